@@ -1,0 +1,113 @@
+"""Shared benchmark plumbing: timing of compiled JAX programs, the run's environment
+(device, versions, flags), a printed table and a JSON record under ``results/bench/``."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import statistics
+import subprocess
+import time
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+
+import jax
+
+RESULTS_DIR = Path(__file__).resolve().parent.parent / "results" / "bench"
+
+
+def time_compiled(fn: Callable, *args, repeats: int = 5) -> dict:
+    """Compile ``jax.jit(fn)`` for ``args`` and time it.
+
+    Returns ``{"compile_s", "median_s", "min_s", "repeats"}``; the first (warm-up) call after
+    compilation is not timed, every timed call ends with ``block_until_ready``.
+    """
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - start)
+    return {
+        "compile_s": compile_s,
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "repeats": repeats,
+        "output": compiled(*args),
+    }
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        )
+        dirty = subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True)
+        return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def environment() -> dict:
+    """Device, versions and flags of this run."""
+    device = jax.devices()[0]
+    versions = {"python": platform.python_version()}
+    for name in (
+        "jax",
+        "jaxlib",
+        "numpy",
+        "scipy",
+        "mujoco",
+        "mujoco-mjx",
+        "flax",
+        "optax",
+        "brax",
+    ):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {
+        "platform": device.platform,
+        "device_kind": device.device_kind,
+        "device_count": jax.device_count(),
+        "host_cpus": os.cpu_count(),
+        "host": platform.machine(),
+        "versions": versions,
+        "flags": {
+            "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
+            "JAX_DEFAULT_MATMUL_PRECISION": str(jax.config.jax_default_matmul_precision),
+            "JAX_ENABLE_X64": bool(jax.config.jax_enable_x64),
+        },
+        "git_commit": _git_commit(),
+        "timestamp": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def print_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> None:
+    """Print rows as an aligned table; ``columns`` are (key, header, format)."""
+    cells = [[h for _, h, _ in columns]]
+    for row in rows:
+        cells.append(
+            [format(row[k], fmt) if row.get(k) is not None else "-" for k, _, fmt in columns]
+        )
+    widths = [max(len(c[i]) for c in cells) for i in range(len(columns))]
+    for n, line in enumerate(cells):
+        print("  ".join(c.rjust(w) for c, w in zip(line, widths, strict=True)))
+        if n == 0:
+            print("  ".join("-" * w for w in widths))
+
+
+def write_json(name: str, record: dict, out_dir: Path | None = None) -> Path:
+    """Write ``record`` to ``<out_dir>/<name>-<platform>.json`` (default ``results/bench``)."""
+    out_dir = Path(out_dir) if out_dir else RESULTS_DIR
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}-{record['environment']['platform']}.json"
+    path.write_text(json.dumps(record, indent=2, default=float) + "\n")
+    return path

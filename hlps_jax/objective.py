@@ -1,0 +1,77 @@
+"""Representation objectives over triplets (s_t, s_{t+1}, s_{t+k}).
+
+- :func:`hlps_loss`: the HLPS objective (paper §3.3, Eq. objective),
+  ``L = Δf¹/Δfᵏ · log(1 + exp(Δz¹ − Δzᵏ))``, averaged over the batch.
+- :func:`lesson_loss`: LESSON's slowness objective (Li et al., 2021), for the baselines.
+
+Every input is ``[..., d]`` (usually ``[B, d]``) with identical shapes; the loss is the mean
+over all leading dimensions.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from hlps_jax.gp import safe_norm
+
+
+def _check_same_shape(**arrays) -> list[jax.Array]:
+    arrays = {k: jnp.asarray(v) for k, v in arrays.items()}
+    shapes = {k: v.shape for k, v in arrays.items()}
+    first = next(iter(shapes.values()))
+    if len(set(shapes.values())) != 1 or len(first) < 1:
+        listing = ", ".join(f"{k} {s}" for k, s in shapes.items())
+        raise ValueError(f"all inputs must have the same shape [..., d] (rank >= 1); got {listing}")
+    return list(arrays.values())
+
+
+def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6) -> jax.Array:
+    """The HLPS objective (Eq. objective), a batch mean of
+
+    ``(Δf¹ + ε) / (Δfᵏ + ε) · softplus(Δz¹ − Δzᵏ)``
+
+    with ``Δf¹ = ‖f_t − f_{t+1}‖``, ``Δfᵏ = ‖f_t − f_{t+k}‖`` (encoder outputs) and
+    ``Δz¹``, ``Δzᵏ`` the same for the GP posterior means z. The softplus pulls one-step
+    neighbours together and pushes k-step ones apart in z; the ratio, a relative distance in
+    f, carries gradient to the encoder too.
+
+    The paper states Δ only up to proportionality; here they are plain Euclidean norms. The
+    small ε (not in the paper) keeps value and gradient finite when distances are 0: two
+    coincident k-step states give the ratio 1 instead of a division by zero.
+
+    Args:
+      f_t, f_t1, f_tk: encoder outputs ``[..., d]`` at s_t, s_{t+1}, s_{t+k}.
+      z_t, z_t1, z_tk: latent subgoals ``[..., d]`` at the same states.
+      eps: ε ≥ 0 added to both norms of the ratio.
+
+    Returns:
+      Scalar loss.
+    """
+    f_t, f_t1, f_tk, z_t, z_t1, z_tk = _check_same_shape(
+        f_t=f_t, f_t1=f_t1, f_tk=f_tk, z_t=z_t, z_t1=z_t1, z_tk=z_tk
+    )
+    ratio = (safe_norm(f_t - f_t1) + eps) / (safe_norm(f_t - f_tk) + eps)
+    margin = safe_norm(z_t - z_t1) - safe_norm(z_t - z_tk)
+    return jnp.mean(ratio * jax.nn.softplus(margin))
+
+
+def lesson_loss(phi_t, phi_t1, phi_tk, margin: float = 1.0) -> jax.Array:
+    """LESSON's slowness objective, as the official code computes it:
+
+    ``mean_b[ mean_d(φ_t − φ_{t+1})² + max(0, margin − mean_d(φ_t − φ_{t+k})²) ]``
+
+    (squared distances averaged over the d latent dimensions, not square-rooted; hinge
+    margin 1).
+
+    Args:
+      phi_t, phi_t1, phi_tk: representations ``[..., d]`` of s_t, s_{t+1}, s_{t+k}.
+      margin: hinge margin on the k-step squared distance.
+
+    Returns:
+      Scalar loss.
+    """
+    phi_t, phi_t1, phi_tk = _check_same_shape(phi_t=phi_t, phi_t1=phi_t1, phi_tk=phi_tk)
+    near = jnp.mean(jnp.square(phi_t - phi_t1), axis=-1)
+    far = jnp.mean(jnp.square(phi_t - phi_tk), axis=-1)
+    return jnp.mean(near + jnp.maximum(0.0, margin - far))
