@@ -79,6 +79,7 @@ def main(argv=None) -> None:
     parser.add_argument("--dense-chunk", type=int, default=256, help="trajectories per dense solve")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--out", default=None, help="output folder (default results/bench)")
+    parser.add_argument("--tag", default="", help="suffix of the JSON file name")
     args = parser.parse_args(argv)
     for name in ("windows", "batches", "trajectories", "steps", "dense_chunk", "repeats"):
         if getattr(args, name) <= 0:
@@ -184,7 +185,7 @@ def main(argv=None) -> None:
         "hyper_parameters": {"amplitude": AMP, "lengthscale": ELL, "noise": NOISE},
         "results": rows,
     }
-    path = benchlib.write_json("gp", record, args.out)
+    path = benchlib.write_json("gp", record, args.out, args.tag)
     print(f"wrote {path}")
 
 

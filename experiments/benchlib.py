@@ -104,10 +104,12 @@ def print_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> None:
             print("  ".join("-" * w for w in widths))
 
 
-def write_json(name: str, record: dict, out_dir: Path | None = None) -> Path:
-    """Write ``record`` to ``<out_dir>/<name>-<platform>.json`` (default ``results/bench``)."""
+def write_json(name: str, record: dict, out_dir: Path | None = None, tag: str = "") -> Path:
+    """Write ``record`` to ``<out_dir>/<name>-<platform>[-<tag>].json`` (default folder
+    ``results/bench``)."""
     out_dir = Path(out_dir) if out_dir else RESULTS_DIR
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{name}-{record['environment']['platform']}.json"
+    suffix = f"-{tag}" if tag else ""
+    path = out_dir / f"{name}-{record['environment']['platform']}{suffix}.json"
     path.write_text(json.dumps(record, indent=2, default=float) + "\n")
     return path
