@@ -15,3 +15,75 @@ def rng(request):
     """A NumPy generator seeded from the test's name: fresh inputs per test, reproducible."""
     seed = zlib.crc32(request.node.nodeid.encode())
     return np.random.default_rng(seed)
+
+
+ROLLOUT_ENVS, ROLLOUT_STEPS, ROLLOUT_CALLS, ROLLOUT_EPISODE = 16, 200, 3, 150
+
+
+class Rollout:
+    """A task's env (episode_length 150, so auto-resets happen) with one compiled program:
+    ``run(state, key)`` = ``ROLLOUT_STEPS`` steps of ``ROLLOUT_ENVS`` envs under uniform
+    random actions through :class:`envs.VmapAutoReset`, returning the final state and the
+    per-step (torso xyz, goal, done, t, final_obs, obs-is-finite)."""
+
+    def __init__(self, name):
+        import jax
+        import jax.numpy as jnp
+
+        import envs
+
+        self.env = envs.make(name, episode_length=ROLLOUT_EPISODE)
+        self.wrapped = envs.VmapAutoReset(self.env)
+        env = self.env
+
+        def run(state, key):
+            def body(state, k):
+                action = jax.random.uniform(k, (ROLLOUT_ENVS, env.action_size), minval=-1, maxval=1)
+                prev_obs = state.obs
+                state = self.wrapped.step(state, action)
+                record = {
+                    "xyz": state.pipeline_state.qpos[:, :3],
+                    "goal": state.info["goal"],
+                    "done": state.done,
+                    "t": state.info["t"],
+                    "final_obs": state.info["final_obs"],
+                    "prev_obs": prev_obs,
+                    "finite": jnp.all(jnp.isfinite(state.obs), axis=-1)
+                    & jnp.all(jnp.isfinite(state.pipeline_state.qvel), axis=-1),
+                }
+                return state, record
+
+            return jax.lax.scan(body, state, jax.random.split(key, ROLLOUT_STEPS))
+
+        self.reset = jax.jit(self.wrapped.reset)
+        self.run = jax.jit(run)
+        self._cache = None
+
+    def trajectory(self):
+        """``ROLLOUT_CALLS`` consecutive programs from seed 0, concatenated (cached)."""
+        import jax
+        import numpy as np
+
+        if self._cache is None:
+            state = self.reset(jax.random.split(jax.random.PRNGKey(0), ROLLOUT_ENVS))
+            parts = []
+            for c in range(ROLLOUT_CALLS):
+                state, rec = self.run(state, jax.random.PRNGKey(100 + c))
+                parts.append(jax.tree.map(np.asarray, rec))
+            self._cache = (state, jax.tree.map(lambda *x: np.concatenate(x), *parts))
+        return self._cache
+
+
+_ROLLOUTS: dict = {}
+
+
+@pytest.fixture(scope="session")
+def rollout():
+    """``rollout(name)`` → the session's shared :class:`Rollout` for that task."""
+
+    def get(name):
+        if name not in _ROLLOUTS:
+            _ROLLOUTS[name] = Rollout(name)
+        return _ROLLOUTS[name]
+
+    return get

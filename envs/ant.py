@@ -1,0 +1,146 @@
+"""The rllab/LESSON ant (the model every HIRO-family paper uses), written out for MJX.
+
+Geometry, joint ranges and masses are gym's Ant (torso sphere r 0.25, capsule legs r 0.08,
+density 5); the physics is rllab's: timestep 0.02 with RK4, 10 frames per control step
+(0.2 s), ±16 torque motors with gear 1 in gym's actuator order, contacts condim 3,
+friction (1, .5, .5), margin 0.01, solref (.02, 1), solimp (.8, .8, .01) — (.995, .995, .01)
+in mazes with movable blocks. The torso starts at z = 0.75 (+ the platform height).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from envs.maze import BIT_BLOCK, BIT_FLOOR, BIT_PLATFORM, BIT_WALL, Maze, blocks_xml, world_xml
+
+TORQUE_LIMIT = 16.0
+TORSO_Z = 0.75
+TORSO_RADIUS = 0.25
+ACTUATOR_ORDER = ("hip_4", "ankle_4", "hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3")
+# (leg body, hip direction (x, y), hip joint, ankle joint, ankle axis, ankle range in degrees)
+LEGS = (
+    ("front_left_leg", (1, 1), 1, "-1 1 0", (30, 70)),
+    ("front_right_leg", (-1, 1), 2, "1 1 0", (-70, -30)),
+    ("back_leg", (-1, -1), 3, "-1 1 0", (-70, -30)),
+    ("right_back_leg", (1, -1), 4, "1 1 0", (30, 70)),
+)
+WALL_CONTACTS = ("torso", "torso_feet", "all")
+INTEGRATORS = {"rk4": "RK4", "euler": "Euler", "implicitfast": "implicitfast"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Physics:
+    """Simulation settings. The default is the faithful rllab setting; the others are options
+    for speed (see BENCHMARKS.md before changing them)."""
+
+    integrator: str = "rk4"
+    timestep: float = 0.02
+    frame_skip: int = 10
+    solver_iterations: int = 4
+    ls_iterations: int = 8
+    wall_contacts: str = "torso_feet"  # which ant geoms collide with walls, platforms, blocks
+    max_geom_pairs: int = -1  # MJX broad-phase cap per collision type (-1: off)
+    max_contact_points: int = 24  # MJX cap on contacts kept per condim, deepest first (-1: off)
+
+    def __post_init__(self):
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator {self.integrator!r}: allowed {sorted(INTEGRATORS)}")
+        if self.wall_contacts not in WALL_CONTACTS:
+            raise ValueError(f"wall_contacts {self.wall_contacts!r}: allowed {WALL_CONTACTS}")
+        if not self.timestep > 0:
+            raise ValueError(f"timestep must be > 0, got {self.timestep}")
+        for name in ("frame_skip", "solver_iterations", "ls_iterations"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def control_dt(self) -> float:
+        return self.timestep * self.frame_skip
+
+
+def _f(*v) -> str:
+    return " ".join(f"{x:.6g}" for x in v)
+
+
+def ant_xml(z0: float, wall_contacts: str) -> str:
+    """The ant body tree; contact bits by ``wall_contacts``."""
+    maze_bits = BIT_WALL | BIT_BLOCK | BIT_PLATFORM
+    bits_torso = BIT_FLOOR | maze_bits
+    bits_leg = BIT_FLOOR | (maze_bits if wall_contacts == "all" else 0)
+    # "torso_feet": a massless sphere at each foot tip carries the maze contacts (one contact
+    # per pair, cheaper than the capsule); the capsules still stand on the floor.
+    tip_bits = maze_bits if wall_contacts == "torso_feet" else 0
+    legs = []
+    for body, (dx, dy), k, ankle_axis, (lo, hi) in LEGS:
+        a, b = 0.2 * dx, 0.2 * dy
+        legs.append(
+            f'<body name="{body}" pos="0 0 0">'
+            f'<geom name="aux_{k}_geom" type="capsule" fromto="0 0 0 {_f(a, b)} 0" size="0.08" '
+            f'contype="{bits_leg}"/>'
+            f'<body name="aux_{k}" pos="{_f(a, b)} 0">'
+            f'<joint name="hip_{k}" type="hinge" pos="0 0 0" axis="0 0 1" range="-30 30"/>'
+            f'<geom name="leg_{k}_geom" type="capsule" fromto="0 0 0 {_f(a, b)} 0" size="0.08" '
+            f'contype="{bits_leg}"/>'
+            f'<body name="foot_{k}" pos="{_f(a, b)} 0">'
+            f'<joint name="ankle_{k}" type="hinge" pos="0 0 0" axis="{ankle_axis}" '
+            f'range="{lo} {hi}"/>'
+            f'<geom name="ankle_{k}_geom" type="capsule" fromto="0 0 0 {_f(2 * a, 2 * b)} 0" '
+            f'size="0.08" contype="{bits_leg}"/>'
+            + (
+                f'<geom name="tip_{k}_geom" type="sphere" pos="{_f(2 * a, 2 * b)} 0" size="0.08" '
+                f'mass="0" contype="{tip_bits}"/>'
+                if tip_bits
+                else ""
+            )
+            + "</body></body></body>"
+        )
+    return (
+        f'<body name="torso" pos="0 0 {z0:.6g}">'
+        f'<camera name="track" mode="trackcom" pos="0 -12 12" xyaxes="1 0 0 0 0.7 0.7"/>'
+        f'<geom name="torso_geom" type="sphere" size="{TORSO_RADIUS}" pos="0 0 0" '
+        f'contype="{bits_torso}"/>'
+        '<joint name="root" type="free" armature="0" damping="0" limited="false" margin="0.01" '
+        'pos="0 0 0"/>' + "".join(legs) + "</body>"
+    )
+
+
+def model_xml(maze: Maze, physics: Physics) -> str:
+    """The whole MJCF: options, defaults, maze, ant, blocks, motors."""
+    solimp = ".995 .995 .01" if maze.blocks else ".8 .8 .01"
+    numeric = "".join(
+        f'<numeric name="{name}" data="{value}"/>'
+        for name, value in (
+            ("max_geom_pairs", physics.max_geom_pairs),
+            ("max_contact_points", physics.max_contact_points),
+        )
+        if value > 0
+    )
+    numeric = f"<custom>{numeric}</custom>" if numeric else ""
+    motors = "".join(
+        f'<motor joint="{j}" ctrlrange="-{TORQUE_LIMIT:g} {TORQUE_LIMIT:g}" ctrllimited="true" '
+        'gear="1"/>'
+        for j in ACTUATOR_ORDER
+    )
+    z0 = TORSO_Z + maze.height_offset
+    return f"""<mujoco model="ant_maze">
+<compiler angle="degree" inertiafromgeom="true"/>
+<option timestep="{physics.timestep:.6g}" integrator="{INTEGRATORS[physics.integrator]}"
+        solver="Newton" iterations="{physics.solver_iterations}"
+        ls_iterations="{physics.ls_iterations}"/>
+<size nconmax="200" njmax="600"/>
+{numeric}
+<visual><global offwidth="640" offheight="480"/></visual>
+<default>
+  <joint armature="1" damping="1" limited="true"/>
+  <geom condim="3" conaffinity="0" margin="0.01" friction="1 0.5 0.5" solref=".02 1"
+        solimp="{solimp}" density="5.0" rgba="0.8 0.6 0.4 1"/>
+</default>
+<worldbody>
+<light pos="0 0 30" dir="0 0 -1" directional="true"/>
+{world_xml(maze)}
+{ant_xml(z0, physics.wall_contacts)}
+{blocks_xml(maze)}
+</worldbody>
+<actuator>{motors}</actuator>
+</mujoco>
+"""

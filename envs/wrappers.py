@@ -1,0 +1,51 @@
+"""Vectorised auto-reset that really resamples start and goal at every episode end.
+
+brax's ``AutoResetWrapper`` swaps in the *first* cached state on ``done``, so a
+goal-conditioned env keeps its first goal forever (the JaxGCRL defect). Here every finished
+episode gets a fresh :meth:`reset` from a key derived from that env's own key, and the
+observation it ended on is kept in ``info["final_obs"]`` for the replay buffer.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State, Wrapper
+
+RESET_SALT = 0x5E7
+
+
+class VmapAutoReset(Wrapper):
+    """``reset(rng [N, 2]) → State [N]`` and ``step(State [N], action [N, A]) → State [N]``.
+
+    On a step whose ``done`` is 1, the returned state is the new episode's first state
+    (new start, new goal), while ``reward``, ``done`` and ``metrics`` still describe the
+    finished transition and ``info["final_obs"]`` holds its last observation. On other
+    steps ``info["final_obs"]`` equals ``obs``.
+    """
+
+    def __init__(self, env: Env):
+        super().__init__(env)
+
+    def reset(self, rng: jax.Array) -> State:
+        state = jax.vmap(self.env.reset)(rng)
+        state.info["final_obs"] = state.obs
+        return state
+
+    def step(self, state: State, action: jax.Array) -> State:
+        info = {k: v for k, v in state.info.items() if k != "final_obs"}
+        stepped = jax.vmap(self.env.step)(state.replace(info=info), action)
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, RESET_SALT))(stepped.info["rng"])
+        fresh = jax.vmap(self.env.reset)(keys)
+        done = stepped.done.astype(bool)
+
+        def pick(new, old):
+            mask = jnp.reshape(done, done.shape + (1,) * (old.ndim - done.ndim))
+            return jnp.where(mask, new, old)
+
+        pipeline_state = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
+        new_info = jax.tree.map(pick, fresh.info, stepped.info)
+        new_info["final_obs"] = stepped.obs
+        return stepped.replace(
+            pipeline_state=pipeline_state, obs=pick(fresh.obs, stepped.obs), info=new_info
+        )

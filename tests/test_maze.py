@@ -1,0 +1,103 @@
+"""envs.maze and envs.ant: layouts, geometry, fused walls, and MJCF that MuJoCo's C engine loads."""
+
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs import ant, maze
+from envs.tasks import TASKS
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_every_generated_mjcf_loads_in_the_c_engine(name):
+    env_xml = ant.model_xml(maze.Maze.create(TASKS[name].grid, TASKS[name].scaling), ant.Physics())
+    m = mujoco.MjModel.from_xml_string(env_xml)
+    assert m.nu == 8 and m.opt.timestep == pytest.approx(0.02)
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+    assert [m.joint(m.actuator_trnid[a, 0]).name for a in range(8)] == list(ant.ACTUATOR_ORDER)
+    np.testing.assert_allclose(m.actuator_ctrlrange, [[-16, 16]] * 8)
+    ant_mass = sum(
+        m.body_mass[m.body(b).id] for b in range(m.nbody) if not m.body(b).name.startswith("block")
+    )
+    assert ant_mass == pytest.approx(0.9109, abs=2e-4)  # rllab ant, density 5
+    d = mujoco.MjData(m)
+    mujoco.mj_step(m, d)
+    assert np.all(np.isfinite(d.qpos))
+
+
+def test_ant_kinematics_and_start_height():
+    m = envs.make("antmaze").mj_model
+    assert (m.nq, m.nv) == (15, 14)
+    assert m.body("torso").pos[2] == pytest.approx(0.75)
+    assert envs.make("antfall").mj_model.body("torso").pos[2] == pytest.approx(2.75)
+    np.testing.assert_allclose(np.degrees(m.jnt_range[m.joint("ankle_1").id]), [30, 70])
+    np.testing.assert_allclose(np.degrees(m.jnt_range[m.joint("ankle_2").id]), [-70, -30])
+    assert m.geom("torso_geom").size[0] == pytest.approx(0.25)
+
+
+def test_solimp_rule_for_movable_blocks():
+    soft = envs.make("antmaze").mj_model
+    stiff = envs.make("antpush").mj_model
+    np.testing.assert_allclose(soft.geom("torso_geom").solimp[:3], [0.8, 0.8, 0.01])
+    np.testing.assert_allclose(stiff.geom("torso_geom").solimp[:3], [0.995, 0.995, 0.01])
+
+
+def test_cell_geometry_puts_the_robot_at_the_origin():
+    mz = maze.Maze.create(maze.U_MAZE, 4.0)
+    np.testing.assert_allclose(mz.cell_center(*mz.robot_cell), [0, 0])
+    np.testing.assert_allclose(mz.cell_center(3, 1), [0, 8])  # the 'g' cell
+    low, high = mz.goal_box
+    np.testing.assert_allclose(low, [-2, -2])
+    np.testing.assert_allclose(high, [10, 10])
+    push = maze.Maze.create(maze.PUSH, 4.0)
+    np.testing.assert_allclose(push.goal_box[0], [-6, -2])
+    np.testing.assert_allclose(push.goal_box[1], [6, 10])
+    np.testing.assert_allclose(push.cell_center(*push.blocks[0].cell), [0, 4])
+    fall = maze.Maze.create(maze.FALL, 4.0)
+    np.testing.assert_allclose(fall.goal_box[0], [-2, -2])
+    np.testing.assert_allclose(fall.goal_box[1], [6, 14])
+    assert fall.height_offset == 2.0 and fall.blocks[0].mass == pytest.approx(0.001)
+    rooms = maze.Maze.create(maze.FOUR_ROOMS, 2.0)
+    np.testing.assert_allclose(rooms.goal_box[0], [-3, -3])
+    np.testing.assert_allclose(rooms.goal_box[1], [15, 15])
+
+
+def test_fused_rectangles_cover_exactly_the_walls():
+    rng = np.random.default_rng(0)
+    for mask in [maze.Maze.create(maze.FOUR_ROOMS, 2).walls, rng.random((7, 9)) < 0.5]:
+        cover = np.zeros(mask.shape, int)
+        for i0, j0, i1, j1 in maze.fuse_rectangles(mask):
+            cover[i0 : i1 + 1, j0 : j1 + 1] += 1
+        np.testing.assert_array_equal(cover, mask.astype(int))  # exact, disjoint
+    assert len(maze.fuse_rectangles(maze.Maze.create(maze.U_MAZE, 4).walls)) == 5
+
+
+def test_collision_geoms_are_few_and_the_visual_walls_match_the_grid():
+    m = envs.make("antmaze").mj_model
+    names = [m.geom(g).name for g in range(m.ngeom)]
+    colliding_walls = [n for n in names if n.startswith(("wall_", "border_")) and "visual" not in n]
+    assert sorted(colliding_walls) == sorted(
+        ["border_west", "border_east", "border_south", "border_north", "wall_0"]
+    )
+    # The inner wall of the U: cells (2,1)-(2,2) → x ∈ [-2, 6], y ∈ [2, 6] (scaling 4).
+    inner = m.geom("wall_0")
+    np.testing.assert_allclose(inner.pos[:2], [2, 4])
+    np.testing.assert_allclose(inner.size[:2], [4, 2])
+    visual_area = sum(
+        4 * m.geom(g).size[0] * m.geom(g).size[1]
+        for g in range(m.ngeom)
+        if "wall_visual" in names[g]
+    )
+    assert visual_area == pytest.approx(18 * 16)  # 18 wall cells of 4 × 4
+
+
+def test_bad_layouts_and_physics_are_rejected():
+    with pytest.raises(ValueError, match="exactly one robot"):
+        maze.Maze.create([[1, 0], [0, 1]], 4)
+    with pytest.raises(ValueError, match="integrator 'verlet'"):
+        ant.Physics(integrator="verlet")
+    with pytest.raises(ValueError, match="wall_contacts"):
+        ant.Physics(wall_contacts="legs")
+    with pytest.raises(ValueError, match="frame_skip must be >= 1"):
+        ant.Physics(frame_skip=0)

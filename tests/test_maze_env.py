@@ -1,0 +1,270 @@
+"""envs.maze_env: MJX vs MuJoCo's C engine, walls, platforms, blocks, goals, view, rewards."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import envs
+from envs import maze as maze_lib
+
+MAZES = ["antmaze", "antmaze_large", "antpush", "antfall", "antfourrooms"]
+_STEPPERS: dict = {}
+
+
+def stepper(name):
+    """(env without noise, jitted env.step) shared by the tests of this file."""
+    if name not in _STEPPERS:
+        env = envs.make(name, xy_noise=0.0)
+        _STEPPERS[name] = (env, jax.jit(env.step))
+    return _STEPPERS[name]
+
+
+def settled_c_state(env, xy, seed=0, steps=30):
+    """A MuJoCo (C) state after ``steps`` random control steps from the rllab reset at ``xy``."""
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(seed)
+    d.qpos[:] = m.qpos0
+    d.qpos[:15] += rng.uniform(-0.1, 0.1, 15)
+    d.qpos[:2] = xy
+    d.qvel[:14] = 0.1 * rng.normal(size=14)
+    for _ in range(steps):
+        d.ctrl[:] = rng.uniform(-16, 16, 8)
+        for _ in range(env.physics.frame_skip):
+            mujoco.mj_step(m, d)
+    return d, rng
+
+
+# Near the U's inner wall; against the Push block; on the Fall platform next to its block.
+C_CASES = {"antmaze": (0.5, 1.3), "antpush": (-1.0, 2.9), "antfall": (0.0, 0.0)}
+# Torso tolerance: 1 cm, except standing on Fall's platform boxes, where MJX's sphere-box
+# contact lets the ant sit ≈ 2 cm lower than the C engine within one control step.
+TORSO_ATOL = {"antmaze": 1e-2, "antpush": 1e-2, "antfall": 3e-2}
+
+
+@pytest.mark.parametrize("name", list(C_CASES))
+def test_one_control_step_agrees_with_the_c_engine(name):
+    env, step = stepper(name)
+    d, rng = settled_c_state(env, C_CASES[name])
+    action = rng.uniform(-1, 1, 8)
+    state = env.reset_to(jax.random.PRNGKey(0), jnp.zeros(2), env.eval_goal)
+    state = state.replace(pipeline_state=mjx.put_data(env.mj_model, d))
+    out = step(state, jnp.asarray(action, jnp.float32))
+    d.ctrl[:] = 16 * action
+    for _ in range(env.physics.frame_skip):
+        mujoco.mj_step(env.mj_model, d)
+    qpos, qvel = np.asarray(out.pipeline_state.qpos), np.asarray(out.pipeline_state.qvel)
+    # Stated tolerance (float32 MJX vs float64 C over 10 RK4 frames in contact with walls,
+    # blocks and platforms): torso position within 1 cm, every joint/slide within 0.05,
+    # velocities within 30 % of their largest magnitude. MJX resolves box contacts with other
+    # contact points than the C engine (the gap is the same in float64 and at 50 solver
+    # iterations), so velocities after contact impulses differ most; see BENCHMARKS.md.
+    np.testing.assert_allclose(qpos[:3], d.qpos[:3], atol=TORSO_ATOL[name])
+    np.testing.assert_allclose(qpos, d.qpos, atol=5e-2)
+    np.testing.assert_allclose(qvel, d.qvel, atol=0.3 * np.abs(d.qvel).max())
+    assert np.abs(qpos - d.qpos).max() > 0  # a real comparison, not the same numbers
+
+
+def test_fall_block_drops_into_the_chasm_when_pushed():
+    env, step = stepper("antfall")
+    m = env.mj_model
+    iy, iz = (m.jnt_qposadr[m.joint(f"block0_{a}").id] for a in "yz")
+    body = m.body("block0").id
+    state = env.reset_eval(jax.random.PRNGKey(0))
+    zero = jnp.zeros(8)
+    push = state.pipeline_state.xfrc_applied.at[body, 1].set(0.2)  # 0.2 N along +y
+    state = state.replace(pipeline_state=state.pipeline_state.replace(xfrc_applied=push))
+    for _ in range(10):  # scripted push, as the ant would with its torso
+        state = step(state, zero)
+    free = jnp.zeros_like(push)
+    state = state.replace(pipeline_state=state.pipeline_state.replace(xfrc_applied=free))
+    for _ in range(10):  # let it fall
+        state = step(state, zero)
+    qpos = np.asarray(state.pipeline_state.qpos)
+    assert qpos[iy] == pytest.approx(4.0, abs=0.05)  # over the chasm (slide limit)
+    assert qpos[iz] == pytest.approx(-2.0, abs=0.05)  # dropped by the platform height: a bridge
+    # Without the push the block rests on the platform.
+    rest = env.reset_eval(jax.random.PRNGKey(0))
+    for _ in range(5):
+        rest = step(rest, zero)
+    assert abs(float(rest.pipeline_state.qpos[iz])) < 0.02
+
+
+@pytest.mark.parametrize("name", MAZES)
+def test_walls_hold_platforms_carry_and_nothing_is_nan(rollout, name):
+    r = rollout(name)
+    _, rec = r.trajectory()
+    mz = r.env.maze
+    xy, z = rec["xyz"][..., :2], rec["xyz"][..., 2]
+    i_r, j_r = mz.robot_cell
+    i = np.rint(xy[..., 1] / mz.scaling).astype(int) + i_r
+    j = np.rint(xy[..., 0] / mz.scaling).astype(int) + j_r
+    inside = (i >= 0) & (i < mz.shape[0]) & (j >= 0) & (j < mz.shape[1])
+    assert inside.all(), "the torso left the maze"
+    assert not mz.walls[i, j].any(), "the torso centre entered a wall cell"
+    assert rec["finite"].all()
+    assert z.min() > 0.1  # never through the floor
+    if mz.elevated:  # over a platform cell, the torso stays above the platform top (z = 2)
+        on_platform = ~mz.chasms[i, j]
+        assert z[on_platform].min() > mz.height_offset
+    moved = np.abs(np.diff(xy, axis=0)).max()
+    assert moved > 0.05  # the ant really moves (noise and random torques)
+
+
+def test_same_rng_same_trajectory(rollout):
+    r = rollout("antmaze")
+    state0 = r.reset(jax.random.split(jax.random.PRNGKey(0), 16))
+    _, a = r.run(state0, jax.random.PRNGKey(100))
+    _, b = r.run(state0, jax.random.PRNGKey(100))
+    _, c = r.run(state0, jax.random.PRNGKey(101))
+    np.testing.assert_array_equal(a["xyz"], b["xyz"])
+    assert not np.array_equal(a["xyz"], c["xyz"])
+    np.testing.assert_array_equal(a["xyz"], r.trajectory()[1]["xyz"][: a["xyz"].shape[0]])
+
+
+@pytest.mark.parametrize("name", MAZES)
+def test_goals_and_starts_never_in_a_wall_or_chasm(name):
+    env = envs.make(name)
+    mz = env.maze
+    keys = jax.random.split(jax.random.PRNGKey(1), 10_000)
+    goals = np.asarray(jax.jit(jax.vmap(env.sample_goal))(keys))
+    starts = np.asarray(jax.jit(jax.vmap(env.sample_start))(keys))
+    low, high = mz.goal_box
+    for pts, allow_blocks in ((goals[:, :2], True), (starts, False)):
+        assert (pts >= low - 1e-5).all() and (pts <= high + 1e-5).all()
+        i = np.floor((pts[:, 1] + mz.scaling / 2) / mz.scaling).astype(int) + mz.robot_cell[0]
+        j = np.floor((pts[:, 0] + mz.scaling / 2) / mz.scaling).astype(int) + mz.robot_cell[1]
+        assert not mz.walls[i, j].any() and not mz.chasms[i, j].any()
+        cells = {tuple(c) for c in mz.sample_cells(allow_blocks)}
+        assert {(a, b) for a, b in zip(i, j, strict=True)} == cells  # every allowed cell is used
+        if not allow_blocks:
+            for b in mz.blocks:
+                assert not ((i == b.cell[0]) & (j == b.cell[1])).any()
+    if name == "antfall":
+        np.testing.assert_allclose(goals[:, 2], 2.5)
+
+
+EVAL_GOALS = {
+    "antmaze": (0, 8),
+    "antmaze_large": (0, 16),
+    "antpush": (0, 8),
+    "antfall": (0, 12, 2.5),
+    "antfourrooms": (14, 14),
+}
+
+
+@pytest.mark.parametrize("name", MAZES)
+def test_eval_goals_starts_and_episode_lengths(name):
+    env = envs.make(name)
+    np.testing.assert_allclose(env.eval_goal, EVAL_GOALS[name])
+    state = env.reset_eval(jax.random.PRNGKey(3))
+    np.testing.assert_allclose(state.info["goal"], EVAL_GOALS[name])
+    assert np.abs(np.asarray(state.pipeline_state.qpos[:2])).max() <= 0.1
+    assert env.episode_length == (1000 if name == "antfourrooms" else 500)
+    assert env.dt == pytest.approx(0.2)
+    assert state.obs.shape == (29 + len(EVAL_GOALS[name]),)
+    np.testing.assert_allclose(state.obs[-len(EVAL_GOALS[name]) :], EVAL_GOALS[name])
+
+
+def view_reference(walls_xy, chasm_xy, block_xy, torso_xy, s):
+    """The rllab/HIRO splatting, written as the official code does it (row, col, fractions)."""
+    view = np.zeros((5, 5, 3))
+    for ch, objects in enumerate((walls_xy, chasm_xy, block_xy)):
+        for ox, oy in objects:
+            row = 2 + (oy - torso_xy[1] + s / 2) / s
+            col = 2 + (ox - torso_xy[0] + s / 2) / s
+            r, rf = int(np.floor(row)), row - np.floor(row)
+            c, cf = int(np.floor(col)), col - np.floor(col)
+            wr = {
+                r: min(1, rf + 0.5) - max(0, rf - 0.5),
+                r - 1: max(0, 0.5 - rf),
+                r + 1: max(0, rf - 0.5),
+            }
+            wc = {
+                c: min(1, cf + 0.5) - max(0, cf - 0.5),
+                c - 1: max(0, 0.5 - cf),
+                c + 1: max(0, cf - 0.5),
+            }
+            for rr, a in wr.items():
+                for cc, b in wc.items():
+                    if 0 <= rr < 5 and 0 <= cc < 5:
+                        view[rr, cc, ch] += a * b
+    return view
+
+
+def test_top_down_view_matches_the_published_example_and_a_reference():
+    env = envs.make("antmaze_large", image=True)  # HIRO's U-maze at scaling 8
+    qpos = env._qpos0
+    view = np.asarray(env.top_down_view(qpos))
+    expected = [[0, 0, 0, 0, 0], [0, 1, 1, 1, 1], [0, 1, 0, 0, 0], [0, 1, 1, 1, 0], [0, 1, 0, 0, 0]]
+    np.testing.assert_allclose(view[..., 0], expected, atol=1e-6)
+    assert np.abs(view[..., 1:]).max() == 0
+    # A hand-made layout with a chasm and a block, at fractional offsets.
+    grid = [[1, 1, 1, 1], [1, "r", 0, 1], [1, -1, "XY", 1], [1, 1, 1, 1]]
+    custom = envs.AntMazeEnv(
+        envs.tasks.TaskSpec("custom", grid, 3.0, (3.0, 0.0)), image=True, xy_noise=0.0
+    )
+    mz = custom.maze
+    walls = [mz.cell_center(i, j) for i, j in np.argwhere(mz.walls)]
+    chasm = [mz.cell_center(i, j) for i, j in np.argwhere(mz.chasms)]
+    for torso, block_shift in (
+        ((0.0, 0.0), (0.0, 0.0)),
+        ((0.7, -1.1), (0.4, 0.9)),
+        ((2.2, 1.6), (-1.3, 0.0)),
+    ):
+        qpos = custom._qpos0.at[:2].set(jnp.asarray(torso))
+        qpos = qpos.at[15:17].set(jnp.asarray(block_shift))
+        block = [mz.cell_center(2, 2) + np.asarray(block_shift)]
+        want = view_reference(walls, chasm, block, torso, 3.0)
+        np.testing.assert_allclose(custom.top_down_view(qpos), want, atol=1e-5)
+    obs = custom._obs(qpos, jnp.zeros(custom.mj_model.nv), jnp.asarray([3.0, 0.0]))
+    assert obs.shape == (29 + 75 + 2,) == (custom.observation_size,)
+    assert float(jnp.abs(obs[:2]).max()) == 0.0  # x, y zeroed
+    np.testing.assert_allclose(obs[29:104], np.asarray(custom.top_down_view(qpos)).reshape(-1))
+
+
+def test_noise_is_reverted_when_it_would_enter_a_wall():
+    env = envs.make("antmaze", xy_noise=3.0)  # huge noise: many draws land in walls
+    qpos = env._qpos0.at[:2].set(jnp.array([0.0, 1.5]))  # 0.5 below the inner wall (y = 2)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2000)
+    out = np.asarray(jax.vmap(env.add_xy_noise, in_axes=(None, 0))(qpos, keys))
+    in_wall = np.asarray(env.in_wall(jnp.asarray(out[:, :2])))
+    assert not in_wall.any()
+    reverted = np.all(out[:, :2] == np.array([0.0, 1.5]), axis=-1)
+    assert 0.2 < reverted.mean() < 0.9  # many draws were reverted, many were kept
+    np.testing.assert_array_equal(
+        out[:, 2:], np.broadcast_to(np.asarray(qpos[2:]), out[:, 2:].shape)
+    )
+    assert bool(env.in_wall(jnp.array([2.0, 4.0]))) and not bool(env.in_wall(jnp.array([8.0, 4.0])))
+
+
+def test_dense_and_sparse_rewards_and_success_radius():
+    dense, sparse = envs.make("antmaze"), envs.make("antmaze", reward="sparse")
+    d = jnp.array([0.0, 1.49, 1.51, 7.0])
+    np.testing.assert_allclose(dense.reward_fn(d), -0.1 * d)
+    np.testing.assert_allclose(sparse.reward_fn(d), [1, 1, 0, 0])
+    state = sparse.reset_to(jax.random.PRNGKey(0), jnp.zeros(2), jnp.array([1.0, 0.5]))
+    assert float(state.metrics["success"]) == 1.0
+    assert float(state.metrics["distance"]) < 1.5
+
+
+def test_fall_success_uses_height():
+    env = envs.make("antfall")
+    # Standing right below the goal in x, y but on the chasm floor (z ≈ 0.6): no success.
+    state = env.reset_to(jax.random.PRNGKey(0), jnp.array([0.0, 12.0]), jnp.array([0.0, 12.0, 2.5]))
+    assert float(state.metrics["success"]) == 1.0  # on the platform (z 2.75): within 1.5
+    low = state.pipeline_state.qpos.at[2].set(0.6)
+    assert float(env._distance(low, state.info["goal"])) > 1.5
+
+
+def test_maze_grid_api_errors():
+    with pytest.raises(ValueError, match="reward 'shaped'"):
+        envs.make("antmaze", reward="shaped")
+    with pytest.raises(ValueError, match="xy_noise must be >= 0"):
+        envs.make("antmaze", xy_noise=-1.0)
+    with pytest.raises(ValueError, match="episode_length must be >= 1"):
+        envs.make("antmaze", episode_length=0)
+    assert maze_lib.Maze.create(maze_lib.FALL, 4).elevated
