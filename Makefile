@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 TASK   ?= antmaze
 AGENT  ?= hlps
 
-.PHONY: install test bench bench-gp train lint clean
+.PHONY: install test bench bench-gp bench-env train lint clean
 
 install: $(STAMP)
 
@@ -20,10 +20,13 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
-bench: bench-gp
+bench: bench-gp bench-env
 
 bench-gp: $(STAMP)
 	$(PY) -m experiments.bench_gp
+
+bench-env: $(STAMP)
+	$(PY) -m experiments.bench_env
 
 train: $(STAMP)
 	@echo "make train TASK=$(TASK) AGENT=$(AGENT): the jitted trainer arrives with issue #4 (flat SAC)"

@@ -5,7 +5,7 @@
 #   for antmaze, at highest precision (physics). JSON and logs under $OUT.
 # Usage on the device, from the repo root with .whl carried:  bash experiments/gpu/run_all.sh
 source "$(dirname "$0")/common.sh"
-export JAX_PLATFORMS=cuda
+export JAX_PLATFORMS=cuda,cpu  # tinygp (a test oracle) calls back to the CPU
 JAX_DEFAULT_MATMUL_PRECISION=highest timeout 150 python3 -m pytest -q -p no:cacheprovider \
   tests/test_gp.py tests/test_kalman.py tests/test_objective.py > "$OUT/tests_core.log" 2>&1
 echo "core tests rc=$?"; tail -2 "$OUT/tests_core.log"
