@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 TASK   ?= antmaze
 AGENT  ?= hlps
 
-.PHONY: install test bench bench-gp bench-env train lint clean
+.PHONY: install test bench bench-gp bench-env check-walls train lint clean
 
 install: $(STAMP)
 
@@ -27,6 +27,9 @@ bench-gp: $(STAMP)
 
 bench-env: $(STAMP)
 	$(PY) -m experiments.bench_env
+
+check-walls: $(STAMP)
+	$(PY) -m experiments.check_walls
 
 train: $(STAMP)
 	@echo "make train TASK=$(TASK) AGENT=$(AGENT): the jitted trainer arrives with issue #4 (flat SAC)"

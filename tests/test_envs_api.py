@@ -1,5 +1,7 @@
 """envs: the registry, option errors, brax compatibility and rendering."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,14 +47,16 @@ def test_brax_training_wrappers_run_the_env_unchanged():
 
 
 def test_render_gives_frames_or_says_there_is_no_gl_backend():
+    """With MUJOCO_GL set (CI installs OSMesa), frames must come; without, a clear error."""
     env = envs.make("antmaze")
     states = [env.reset(jax.random.PRNGKey(k)) for k in range(2)]
-    try:
+    if os.environ.get("MUJOCO_GL"):
         frames = envs.render(env, states, width=64, height=48)
-    except RuntimeError as err:
-        assert "no OpenGL backend" in str(err) and "MUJOCO_GL" in str(err)
-    else:
         assert frames.shape == (2, 48, 64, 3) and frames.dtype == np.uint8
-        assert frames.std() > 0
+        assert frames.std() > 10  # a real picture: walls, floor and the ant
+        assert np.abs(frames[0].astype(int) - frames[1].astype(int)).max() > 0  # two starts
+        return
+    with pytest.raises(RuntimeError, match="no OpenGL backend.*MUJOCO_GL"):
+        envs.render(env, states, width=64, height=48)
     with pytest.raises(ValueError, match="leading time axis"):
         envs.render(env, np.zeros(3))
