@@ -35,17 +35,30 @@ class VmapAutoReset(Wrapper):
     def step(self, state: State, action: jax.Array) -> State:
         info = {k: v for k, v in state.info.items() if k != "final_obs"}
         stepped = jax.vmap(self.env.step)(state.replace(info=info), action)
-        keys = jax.vmap(lambda k: jax.random.fold_in(k, RESET_SALT))(stepped.info["rng"])
-        fresh = jax.vmap(self.env.reset)(keys)
         done = stepped.done.astype(bool)
 
-        def pick(new, old):
-            mask = jnp.reshape(done, done.shape + (1,) * (old.ndim - done.ndim))
-            return jnp.where(mask, new, old)
+        def with_resets(stepped):
+            keys = jax.vmap(lambda k: jax.random.fold_in(k, RESET_SALT))(stepped.info["rng"])
+            fresh = jax.vmap(self.env.reset)(keys)
 
-        pipeline_state = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
-        new_info = jax.tree.map(pick, fresh.info, stepped.info)
-        new_info["final_obs"] = stepped.obs
-        return stepped.replace(
-            pipeline_state=pipeline_state, obs=pick(fresh.obs, stepped.obs), info=new_info
+            def pick(new, old):
+                mask = jnp.reshape(done, done.shape + (1,) * (old.ndim - done.ndim))
+                return jnp.where(mask, new, old)
+
+            return jax.tree.map(
+                pick,
+                (fresh.pipeline_state, fresh.obs, fresh.info),
+                (stepped.pipeline_state, stepped.obs, stepped.info),
+            )
+
+        # Resets are computed only on steps where some episode ended (a vmap over seeds
+        # outside turns this into a select, which is still correct).
+        pipeline_state, obs, new_info = jax.lax.cond(
+            jnp.any(done),
+            with_resets,
+            lambda s: (s.pipeline_state, s.obs, s.info),
+            stepped,
         )
+        new_info = dict(new_info)
+        new_info["final_obs"] = stepped.obs
+        return stepped.replace(pipeline_state=pipeline_state, obs=obs, info=new_info)

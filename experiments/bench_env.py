@@ -84,6 +84,12 @@ def main(argv=None) -> None:
             except ValueError:
                 pass
 
+    try:
+        for t in ["ant", *tasks]:
+            envs.make(t, **options)
+    except (ValueError, TypeError) as err:
+        parser.error(f"--option: {err}")
+
     rows = []
     for n in ns:
         ceiling = measure(envs.make("ant", **options), n, args.steps, args.repeats)
