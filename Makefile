@@ -5,7 +5,11 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
 TASK   ?= antmaze
-AGENT  ?= hlps
+AGENT  ?= sac
+STEPS  ?= 10000
+SEEDS  ?= 1
+RUN    ?=
+ARGS   ?=
 
 .PHONY: install test bench bench-gp bench-env check-walls train lint clean
 
@@ -31,10 +35,10 @@ bench-env: $(STAMP)
 check-walls: $(STAMP)
 	$(PY) -m experiments.check_walls
 
+# make train TASK=antmaze AGENT=sac STEPS=10000 SEEDS=1 RUN=name ARGS="--num-envs 64 ..."
 train: $(STAMP)
-	@echo "make train TASK=$(TASK) AGENT=$(AGENT): the jitted trainer arrives with issue #4 (flat SAC)"
-	@echo "and issue #5 (HLPS). Until then, try the pure core:  $(PY) -m experiments.demo_core"
-	$(PY) -m experiments.demo_core
+	$(PY) -m hlps_jax.train --task $(TASK) --agent $(AGENT) --steps $(STEPS) --seeds $(SEEDS) \
+	  $(if $(RUN),--run $(RUN)) $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check hlps_jax envs experiments tests

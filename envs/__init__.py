@@ -1,5 +1,6 @@
 """MJX Ant task suite: ``antmaze``, ``antmaze_large``, ``antpush``, ``antfall``,
-``antfourrooms`` (and ``ant``, the plain ant with no maze, a throughput ceiling).
+``antfourrooms`` (and ``ant``, the plain ant with no maze, a throughput ceiling), plus
+``point``, a point mass with no physics engine for fast learning checks.
 
 >>> import envs
 >>> env = envs.make("antmaze", reward="dense", xy_noise=0.1)
@@ -13,10 +14,11 @@ import inspect
 
 from envs.ant import Physics
 from envs.maze_env import AntMazeEnv
+from envs.point import PointEnv
 from envs.tasks import TASKS
 from envs.wrappers import VmapAutoReset
 
-__all__ = ["AntMazeEnv", "Physics", "VmapAutoReset", "make", "names", "render"]
+__all__ = ["AntMazeEnv", "Physics", "PointEnv", "VmapAutoReset", "make", "names", "render"]
 
 _PHYSICS_FIELDS = tuple(f.name for f in dataclasses.fields(Physics))
 _ENV_OPTIONS = tuple(
@@ -24,14 +26,15 @@ _ENV_OPTIONS = tuple(
     for p in inspect.signature(AntMazeEnv.__init__).parameters
     if p not in ("self", "task", "physics")
 )
+_POINT_OPTIONS = ("reward", "xy_noise", "random_start", "episode_length")
 
 
 def names() -> list[str]:
     """The task names :func:`make` accepts."""
-    return list(TASKS)
+    return [*TASKS, "point"]
 
 
-def make(name: str, **options) -> AntMazeEnv:
+def make(name: str, **options) -> AntMazeEnv | PointEnv:
     """Build a task by name.
 
     Options: ``reward`` ("dense" | "sparse"), ``xy_noise`` (σ ≥ 0), ``random_start``,
@@ -39,8 +42,15 @@ def make(name: str, **options) -> AntMazeEnv:
     ``timestep``, ``frame_skip``, ``solver_iterations``, ``ls_iterations``, ``wall_contacts``,
     ``max_geom_pairs``), or ``physics=Physics(...)``.
     """
-    if name not in TASKS:
+    if name not in names():
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(names())}")
+    if name == "point":
+        unknown = sorted(set(options) - set(_POINT_OPTIONS))
+        if unknown:
+            raise ValueError(
+                f"unknown option(s) {unknown} for 'point'; valid: {', '.join(_POINT_OPTIONS)}"
+            )
+        return PointEnv(**options)
     allowed = set(_ENV_OPTIONS) | set(_PHYSICS_FIELDS) | {"physics"}
     unknown = sorted(set(options) - allowed)
     if unknown:

@@ -12,7 +12,15 @@ import envs
 
 
 def test_names_and_make():
-    assert envs.names() == ["antmaze", "antmaze_large", "antpush", "antfall", "antfourrooms", "ant"]
+    assert envs.names() == [
+        "antmaze",
+        "antmaze_large",
+        "antpush",
+        "antfall",
+        "antfourrooms",
+        "ant",
+        "point",
+    ]
     env = envs.make("antpush", reward="sparse", xy_noise=0.0, solver_iterations=2)
     assert isinstance(env, Env) and env.backend == "mjx"
     assert env.action_size == 8 and env.observation_size == 31

@@ -1,0 +1,60 @@
+"""Flat (non-hierarchical) goal-conditioned agent: SAC or TD3 on ``[s, goal]`` (the env's
+observation already ends with the goal). The paper's "flat RL" baseline row."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from hlps_jax import replay, sac, td3
+from hlps_jax.types import Transition
+
+LEARNERS = {"sac": sac, "td3": td3}
+
+
+@dataclasses.dataclass(frozen=True)
+class FlatAgent:
+    """``learner``: ``"sac"`` or ``"td3"`` with its config; ``random_steps``: env steps per seed
+    of uniform random actions before the policy acts; ``batch_size``: transitions per update."""
+
+    learner: str
+    config: sac.SACConfig | td3.TD3Config
+    batch_size: int = 256
+    random_steps: int = 5_000
+
+    @property
+    def module(self):
+        return LEARNERS[self.learner]
+
+    def create(self, key: jax.Array, env):
+        ones = jnp.ones(env.action_size, jnp.float32)
+        return self.module.create(key, self.config, env.observation_size, -ones, ones)
+
+    def act(self, state, obs, key, env_steps, deterministic: bool = False):
+        if deterministic:
+            return self.module.act(state, obs, key, deterministic=True)
+
+        def uniform(_):
+            return jax.random.uniform(key, obs.shape[:-1] + state.action_low.shape, minval=-1.0)
+
+        def policy(_):
+            return self.module.act(state, obs, key)
+
+        return jax.lax.cond(env_steps < self.random_steps, uniform, policy, None)
+
+    def transition(self, obs, action, next_state) -> Transition:
+        terminal = next_state.info.get("terminal", jnp.zeros_like(next_state.reward))
+        return Transition(
+            obs=obs,
+            action=action,
+            reward=next_state.reward,
+            next_obs=next_state.info["final_obs"],
+            discount=1.0 - terminal,
+        )
+
+    def update(self, state, buffer: replay.ReplayState, key: jax.Array):
+        k_sample, k_update = jax.random.split(key)
+        batch = jax.tree.map(lambda x: x[:, 0], replay.sample(buffer, k_sample, self.batch_size))
+        return self.module.update(state, batch, k_update)

@@ -1,0 +1,86 @@
+"""Atomic orbax checkpoints of a whole training state (agent, replay buffers, env states, rng).
+
+The state is saved as its flat list of leaves (plus a JSON record); restoring needs a
+state of the same structure (``jax.eval_shape`` of the init function gives one for free) and
+rebuilds the pytree from its treedef. Orbax writes each step into a temporary directory and
+renames it when complete, so a kill during a save leaves the previous checkpoint as the
+latest one.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+def _key(i: int) -> str:
+    return f"leaf_{i:05d}"
+
+
+class Checkpointer:
+    """``save(step, state, meta)`` / ``restore(like) → (state, meta)`` under ``directory``,
+    keeping the ``max_to_keep`` newest steps."""
+
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2):
+        self.directory = os.path.abspath(os.fspath(directory))
+        self.manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=max_to_keep, enable_async_checkpointing=False, create=True
+            ),
+        )
+
+    def latest_step(self) -> int | None:
+        self.manager.reload()
+        return self.manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        self.manager.reload()
+        return list(self.manager.all_steps())
+
+    def save(self, step: int, state, meta: dict) -> None:
+        """Write ``state`` (any pytree of arrays) and the JSON-able ``meta`` as ``step``;
+        returns when the checkpoint is complete on disk."""
+        leaves = jax.tree.leaves(state)
+        items = {_key(i): np.asarray(x) for i, x in enumerate(leaves) if np.size(x) > 0}
+        self.manager.save(
+            int(step),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(items), meta=ocp.args.JsonSave(meta)
+            ),
+            force=True,
+        )
+        self.manager.wait_until_finished()
+
+    def restore(self, like, step: int | None = None):
+        """Restore ``step`` (default: the latest) into the structure of ``like`` (arrays or
+        ``jax.ShapeDtypeStruct`` leaves). Returns ``(state, meta)``."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint under {self.directory}")
+        leaves, treedef = jax.tree.flatten(like)
+        abstract = {
+            _key(i): jax.ShapeDtypeStruct(x.shape, x.dtype)
+            for i, x in enumerate(leaves)
+            if np.prod(x.shape) > 0
+        }
+        restored = self.manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+            ),
+        )
+        values = [
+            restored.state[_key(i)] if _key(i) in abstract else np.zeros(x.shape, x.dtype)
+            for i, x in enumerate(leaves)
+        ]
+        for i, (v, x) in enumerate(zip(values, leaves, strict=True)):
+            if v.shape != x.shape or v.dtype != x.dtype:
+                raise ValueError(
+                    f"checkpoint {step} leaf {i} is {v.shape} {v.dtype}, expected "
+                    f"{x.shape} {x.dtype}: the run's configuration changed"
+                )
+        return jax.tree.unflatten(treedef, values), dict(restored.meta)

@@ -1,0 +1,296 @@
+"""Frozen training configuration, per-task presets, and a command line generated from them.
+
+Every field of :class:`TrainConfig` (and of its nested ``env``, ``sac`` and ``td3`` configs)
+is a flag: ``--num-envs 64``, ``--env.xy-noise 0``, ``--sac.actor-lr 3e-4``,
+``--sac.hidden 256,256``. Values are applied in the order defaults → task preset → flags.
+
+Why argparse rather than tyro: the flags are generated from the same dataclasses (so nothing
+is listed twice), the task preset must be applied *between* the defaults and the flags, and
+a bad value must end the program with exactly one line saying what is allowed — tyro prints a
+multi-line panel. It also keeps the dependency list short.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import types
+import typing
+
+from hlps_jax.sac import SACConfig
+from hlps_jax.td3 import TD3Config
+
+AGENTS = ("sac", "td3")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Task options passed to :func:`envs.make` (see :class:`envs.AntMazeEnv`)."""
+
+    reward: str = "dense"
+    xy_noise: float = 0.1
+    random_start: bool = True
+    image: bool = False
+    episode_length: int = 0  # 0: the task's own (500; FourRooms 1000)
+
+    def options(self, task: str) -> dict:
+        opts = {"reward": self.reward, "xy_noise": self.xy_noise, "random_start": self.random_start}
+        if task != "point":
+            opts["image"] = self.image
+        if self.episode_length:
+            opts["episode_length"] = self.episode_length
+        return opts
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Step counts are env steps *per seed* (summed over its envs).
+
+    ``utd``: gradient updates per collected env transition. The paper updates the low level
+    once per env step of its single env, so the default is 1.0, i.e.
+    ``updates_per_step = round(utd · num_envs)`` updates per vectorised training step.
+    ``learning_starts``: env steps of uniform random actions before the first update.
+    ``eval_every``: env steps between evaluations (the paper: 25 000); a run also evaluates at
+    its end. ``checkpoint_every``: evaluation intervals between checkpoints (and at the end).
+    ``run``: the run's name under ``runs_dir`` (default ``<task>_<agent>``); restarting with the
+    same name resumes it.
+    """
+
+    task: str = "antmaze"
+    agent: str = "sac"
+    steps: int = 10_000
+    seeds: int = 1
+    seed: int = 0
+    num_envs: int = 16
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    utd: float = 1.0
+    learning_starts: int = 5_000
+    eval_every: int = 25_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 1
+    run: str = ""
+    runs_dir: str = "runs"
+    env: EnvConfig = EnvConfig()
+    sac: SACConfig = SACConfig()
+    td3: TD3Config = TD3Config()
+
+    # --- derived schedule -------------------------------------------------------------
+    @property
+    def run_name(self) -> str:
+        return self.run or f"{self.task}_{self.agent}"
+
+    @property
+    def updates_per_step(self) -> int:
+        return max(1, round(self.utd * self.num_envs))
+
+    @property
+    def train_steps(self) -> int:
+        """Vectorised training steps: ``steps`` rounded up to whole steps of ``num_envs``."""
+        return math.ceil(self.steps / self.num_envs)
+
+    @property
+    def interval_steps(self) -> int:
+        """Training steps per evaluation interval (``eval_every`` rounded, at least 1)."""
+        return max(1, round(self.eval_every / self.num_envs))
+
+    @property
+    def capacity_per_env(self) -> int:
+        return self.buffer_size // self.num_envs
+
+    def validate(self, task_names=None) -> None:
+        """Raise ``ValueError`` with one line naming the bad value and what is allowed."""
+        if task_names is not None and self.task not in task_names:
+            raise ValueError(f"unknown task {self.task!r}; allowed: {', '.join(task_names)}")
+        if self.agent not in AGENTS:
+            raise ValueError(f"unknown agent {self.agent!r}; allowed: {', '.join(AGENTS)}")
+        for name in ("steps", "seeds", "num_envs", "batch_size", "eval_every", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        if self.learning_starts < 0:
+            raise ValueError(f"learning_starts must be >= 0, got {self.learning_starts}")
+        if not self.utd > 0:
+            raise ValueError(f"utd must be > 0 (updates per env transition), got {self.utd}")
+        if self.capacity_per_env < 2:
+            raise ValueError(
+                f"buffer_size {self.buffer_size} gives {self.capacity_per_env} steps per env for "
+                f"{self.num_envs} envs; allowed: buffer_size >= 2 * num_envs"
+            )
+        if self.batch_size > self.buffer_size:
+            raise ValueError(
+                f"batch_size {self.batch_size} is larger than buffer_size {self.buffer_size}; "
+                "allowed: batch_size <= buffer_size"
+            )
+        if self.env.reward not in ("dense", "sparse"):
+            raise ValueError(f"env.reward {self.env.reward!r}; allowed: dense, sparse")
+        if not self.env.xy_noise >= 0:
+            raise ValueError(f"env.xy_noise must be >= 0, got {self.env.xy_noise}")
+        if self.env.episode_length < 0:
+            raise ValueError(f"env.episode_length must be >= 0, got {self.env.episode_length}")
+        if "/" in self.run_name or self.run_name in (".", ".."):
+            raise ValueError(f"run {self.run_name!r}: allowed a plain directory name")
+        self.learner_config.validate()
+
+    @property
+    def learner_config(self):
+        return {"sac": self.sac, "td3": self.td3}[self.agent]
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        return _from_dict(cls, d)
+
+
+def _from_dict(cls, d):
+    kwargs = {}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        value, hint = d[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            value = _from_dict(hint, value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+# Per-task presets, applied after the defaults and before the flags.
+PRESETS: dict[str, dict] = {
+    # The point mass learns in seconds: small networks, short intervals.
+    "point": {
+        "num_envs": 4,
+        "batch_size": 128,
+        "learning_starts": 500,
+        "eval_every": 2_000,
+        "steps": 4_000,
+        "sac": {"hidden": (64, 64)},
+        "td3": {"hidden": (64, 64)},
+    },
+    # FourRooms: 1000-step episodes come from the task itself (envs.tasks).
+}
+
+
+def with_overrides(config, overrides: dict):
+    """``dataclasses.replace`` that recurses into nested config dataclasses."""
+    changes = {}
+    for key, value in overrides.items():
+        current = getattr(config, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            value = with_overrides(current, value)
+        changes[key] = value
+    return dataclasses.replace(config, **changes)
+
+
+def changed_fields(a, b, prefix="") -> list[str]:
+    """Dotted names of the fields where two configs differ."""
+    out = []
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if dataclasses.is_dataclass(x):
+            out += changed_fields(x, y, f"{prefix}{f.name}.")
+        elif x != y:
+            out.append(f"{prefix}{f.name}")
+    return out
+
+
+# --- command line ----------------------------------------------------------------------
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit status 2, nothing written
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _parse_bool(text: str) -> bool:
+    low = text.lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+def _parse_ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in text.split(",") if t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}"
+        ) from None
+
+
+def _parse_optional_float(text: str) -> float | None:
+    return None if text.lower() == "none" else float(text)
+
+
+def _converter(hint):
+    if hint is bool:
+        return _parse_bool, "BOOL"
+    if hint is int:
+        return int, "INT"
+    if hint is float:
+        return float, "FLOAT"
+    if hint is str:
+        return str, "STR"
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        return _parse_ints, "INTS"
+    if origin in (typing.Union, types.UnionType) and float in typing.get_args(hint):
+        return _parse_optional_float, "FLOAT|none"
+    raise TypeError(f"no command-line converter for {hint}")
+
+
+def _add_flags(parser, cls, prefix=""):
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            _add_flags(parser, hint, f"{prefix}{f.name}.")
+            continue
+        conv, metavar = _converter(hint)
+        flag = "--" + (prefix + f.name).replace("_", "-")
+        parser.add_argument(
+            flag,
+            dest=prefix + f.name,
+            type=conv,
+            default=None,
+            metavar=metavar,
+            help=f"default {f.default!r}",
+        )
+
+
+def make_parser(prog: str = "python -m hlps_jax.train") -> argparse.ArgumentParser:
+    parser = _OneLineParser(prog=prog, description="Train an agent on an MJX task.")
+    _add_flags(parser, TrainConfig)
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def parse_args(argv, task_names) -> tuple[TrainConfig, argparse.Namespace]:
+    """Flags → validated :class:`TrainConfig` (defaults → task preset → flags). A bad value
+    exits with status 2 and one line on stderr."""
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    flat = {k: v for k, v in vars(args).items() if v is not None and k != "quiet"}
+    nested: dict = {}
+    for key, value in flat.items():
+        node = nested
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    task = nested.get("task", TrainConfig.task)
+    config = with_overrides(TrainConfig(), PRESETS.get(task, {}))
+    try:
+        config = with_overrides(config, nested)
+        config.validate(task_names)
+    except (ValueError, TypeError) as err:
+        parser.error(str(err))
+    return config, args

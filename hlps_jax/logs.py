@@ -1,0 +1,77 @@
+"""Run outputs: ``metrics.csv`` (one row per seed per evaluation) and TensorBoard events."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+
+COLUMNS = (
+    "env_steps",
+    "seed",
+    "success_eval_goal",
+    "success_random_goal",
+    "return_eval_goal",
+    "return_random_goal",
+    "train_return",
+    "train_success",
+    "critic_loss",
+    "actor_loss",
+    "alpha",
+    "q",
+    "updates",
+    "env_steps_per_s",
+    "wall_s",
+)
+
+
+class RunLog:
+    """Appends evaluation rows to ``metrics.csv`` and TensorBoard (``tb/``).
+
+    When a run resumes from a checkpoint at ``resume_env_steps``, rows written after that
+    checkpoint (by an interrupted process) are dropped first, so the CSV never repeats a step.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, resume_env_steps: int | None = None):
+        self.run_dir = Path(run_dir)
+        self.csv_path = self.run_dir / "metrics.csv"
+        if resume_env_steps is None or not self.csv_path.exists():
+            with open(self.csv_path, "w", newline="") as f:
+                csv.writer(f).writerow(COLUMNS)
+        else:
+            with open(self.csv_path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["env_steps"]) <= resume_env_steps]
+            tmp = self.csv_path.with_suffix(".csv.tmp")
+            with open(tmp, "w", newline="") as f:
+                w = csv.DictWriter(f, COLUMNS)
+                w.writeheader()
+                w.writerows(rows)
+            os.replace(tmp, self.csv_path)
+        from tensorboardX import SummaryWriter
+
+        self.tb = SummaryWriter(str(self.run_dir / "tb"))
+
+    def write(self, rows: list[dict]) -> None:
+        with open(self.csv_path, "a", newline="") as f:
+            w = csv.DictWriter(f, COLUMNS, extrasaction="ignore")
+            for row in rows:
+                w.writerow({k: row.get(k, "") for k in COLUMNS})
+        for row in rows:
+            for k in COLUMNS[2:]:
+                v = row.get(k)
+                if isinstance(v, float | int) and math.isfinite(v):
+                    self.tb.add_scalar(f"seed{row['seed']}/{k}", v, row["env_steps"])
+        self.tb.flush()
+
+    def close(self) -> None:
+        self.tb.close()
+
+
+def read_csv(path: str | os.PathLike) -> list[dict]:
+    """Rows of a ``metrics.csv`` with numbers parsed."""
+    with open(path, newline="") as f:
+        return [
+            {k: float(v) if v not in ("", None) else math.nan for k, v in r.items()}
+            for r in csv.DictReader(f)
+        ]

@@ -1,0 +1,448 @@
+"""The end-to-end jitted trainer: ``make_train(config) → train``, and its command line.
+
+One compiled program per evaluation interval::
+
+    interval(TrainState, n) = fori_loop_n( vmap_seeds( train_step ) )
+    train_step = agent.act → env.step (vectorised, real auto-reset) → replay.insert
+                 → lax.cond(warm, scan_{updates_per_step}(agent.update), skip)
+
+``n`` is a traced argument, so the full intervals and the shorter last one (or the first one
+after a resume) share one program. Python runs only between intervals: evaluation (a second
+compiled program), logging and checkpoints. The train state is donated, so the replay
+buffers are updated in place. Seeds are a ``vmap`` over everything but the step counter,
+which stays unbatched so that warm-up switches remain real conditionals.
+
+Bit-identical resume: the training stream depends only on the train state (agent, buffers,
+env states, per-seed keys, step), never on how the steps are split into calls, and
+evaluation draws from its own key (``seed``, env steps), so a run restarted from any
+checkpoint continues exactly as an uninterrupted one (on the CPU; GPU reductions need not
+be deterministic).
+
+Command line::
+
+    python -m hlps_jax.train --task antmaze --agent sac --steps 20000 --seeds 2 --run demo
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from hlps_jax import replay
+from hlps_jax.agents import FlatAgent
+from hlps_jax.checkpoint import Checkpointer
+from hlps_jax.config import TrainConfig, changed_fields, parse_args
+
+EVAL_SALT = 0x0E7A1
+LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss")
+STEP_COUNTERS = ("update_steps", "updates", "episodes", "return_sum", "success_sum")
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+class SeedState(struct.PyTreeNode):
+    """Everything one seed carries: leaves have a leading seed axis inside ``TrainState``."""
+
+    agent: Any
+    buffer: replay.ReplayState
+    env_state: Any  # brax State [N]
+    rng: jax.Array
+    episode_return: jax.Array  # [N] return so far of each env's running episode
+    episode_success: jax.Array  # [N] 1 once the running episode has reached its goal
+
+
+class TrainState(struct.PyTreeNode):
+    step: jax.Array  # int32 []: training steps done (shared by all seeds)
+    seeds: SeedState  # leaves [S, ...]
+
+
+def make_agent(config: TrainConfig) -> FlatAgent:
+    return FlatAgent(
+        learner=config.agent,
+        config=config.learner_config,
+        batch_size=config.batch_size,
+        random_steps=config.learning_starts,
+    )
+
+
+def make_env(config: TrainConfig):
+    import envs
+
+    return envs.make(config.task, **config.env.options(config.task))
+
+
+class Programs:
+    """The jitted pieces of a run, for users who drive training themselves.
+
+    - ``init(rng) → TrainState``
+    - ``interval(TrainState, n) → (TrainState, metrics)``: ``n`` training steps; metrics are
+      per-seed sums (``[S]`` leaves); the state argument is donated.
+    - ``evaluate(agents, key) → metrics``: deterministic episodes per seed, ``[S]`` leaves.
+    """
+
+    def __init__(self, config: TrainConfig, env=None, agent=None):
+        import envs
+
+        config.validate()
+        self.config = config
+        self.env = env if env is not None else make_env(config)
+        self.agent = agent if agent is not None else make_agent(config)
+        self.wrapped = envs.VmapAutoReset(self.env)
+        self.init = jax.jit(self._init)
+        self.interval = jax.jit(self._interval, donate_argnums=0)
+        self.evaluate = jax.jit(self._evaluate)
+        self._compiled = None
+
+    def compiled(self, state: TrainState):
+        """Ahead-of-time compiled ``(interval, evaluate)`` for states like ``state``; compiled
+        once per :class:`Programs` and reused by every later call."""
+        if self._compiled is None:
+            interval = self.interval.lower(state, jnp.int32(1)).compile()
+            evaluate = self.evaluate.lower(state.seeds.agent, self.eval_key(0)).compile()
+            self._compiled = (interval, evaluate)
+        return self._compiled
+
+    # --- init ---------------------------------------------------------------------------
+    def _init_seed(self, key: jax.Array) -> SeedState:
+        cfg, n = self.config, self.config.num_envs
+        k_agent, k_env, k_run = jax.random.split(key, 3)
+        agent_state = self.agent.create(k_agent, self.env)
+        env_state = self.wrapped.reset(jax.random.split(k_env, n))
+        example = self.agent.transition(env_state.obs, self._zero_action(), env_state)
+        example = jax.tree.map(lambda x: x[0], example)
+        return SeedState(
+            agent=agent_state,
+            buffer=replay.init(example, n, cfg.capacity_per_env),
+            env_state=env_state,
+            rng=k_run,
+            episode_return=jnp.zeros(n),
+            episode_success=jnp.zeros(n),
+        )
+
+    def _zero_action(self):
+        return jnp.zeros((self.config.num_envs, self.env.action_size), jnp.float32)
+
+    def _init(self, rng: jax.Array) -> TrainState:
+        keys = jax.random.split(rng, self.config.seeds)
+        return TrainState(step=jnp.zeros((), jnp.int32), seeds=jax.vmap(self._init_seed)(keys))
+
+    # --- one training step of one seed --------------------------------------------------
+    def _update_metrics_shape(self, seed: SeedState):
+        _, metrics = jax.eval_shape(
+            self.agent.update, seed.agent, seed.buffer, jax.random.PRNGKey(0)
+        )
+        return metrics
+
+    def _seed_step(self, step: jax.Array, s: SeedState):
+        cfg, agent, n = self.config, self.agent, self.config.num_envs
+        rng, k_act, k_update = jax.random.split(s.rng, 3)
+        env_steps = step * n
+        obs = s.env_state.obs
+        action = agent.act(s.agent, obs, k_act, env_steps)
+        next_state = self.wrapped.step(s.env_state, action)
+        buffer = replay.insert(s.buffer, agent.transition(obs, action, next_state))
+
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), self._update_metrics_shape(s))
+
+        def learn(agent_state):
+            keys = jax.random.split(k_update, cfg.updates_per_step)
+            agent_state, m = jax.lax.scan(
+                lambda a, k: agent.update(a, buffer, k), agent_state, keys
+            )
+            return agent_state, jax.tree.map(jnp.mean, m), jnp.float32(cfg.updates_per_step)
+
+        def wait(agent_state):
+            return agent_state, zeros, jnp.float32(0.0)
+
+        # `step` is unbatched under the seed vmap, so this stays a real conditional.
+        warm = env_steps + n >= cfg.learning_starts
+        agent_state, update_metrics, n_updates = jax.lax.cond(warm, learn, wait, s.agent)
+
+        done = next_state.done
+        ret = s.episode_return + next_state.reward
+        reached = jnp.maximum(s.episode_success, next_state.metrics["success"])
+        out = {
+            **{k: v * (n_updates > 0) for k, v in update_metrics.items()},
+            "update_steps": (n_updates > 0).astype(jnp.float32),
+            "updates": n_updates,
+            "episodes": jnp.sum(done),
+            "return_sum": jnp.sum(ret * done),
+            "success_sum": jnp.sum(reached * done),
+        }
+        new = s.replace(
+            agent=agent_state,
+            buffer=buffer,
+            env_state=next_state,
+            rng=rng,
+            episode_return=ret * (1.0 - done),
+            episode_success=reached * (1.0 - done),
+        )
+        return new, out
+
+    def _interval(self, state: TrainState, n_steps: jax.Array):
+        step_all = jax.vmap(self._seed_step, in_axes=(None, 0))
+        # Per-seed sums of the update metrics and episode counters (shapes known without
+        # tracing the env step a second time).
+        one_seed = jax.tree.map(lambda x: x[0], state.seeds)
+        keys = [*self._update_metrics_shape(one_seed), *STEP_COUNTERS]
+        acc0 = {k: jnp.zeros(self.config.seeds, jnp.float32) for k in keys}
+
+        def body(_, carry):
+            state, acc = carry
+            seeds, out = step_all(state.step, state.seeds)
+            acc = jax.tree.map(lambda a, o: a + o.astype(jnp.float32), acc, out)
+            return state.replace(step=state.step + 1, seeds=seeds), acc
+
+        return jax.lax.fori_loop(0, n_steps, body, (state, acc0))
+
+    # --- evaluation -----------------------------------------------------------------------
+    def _evaluate(self, agents, key: jax.Array):
+        env, agent, episodes = self.env, self.agent, self.config.eval_episodes
+
+        def one_seed(agent_state, key):
+            k_fixed, k_random, k_act = jax.random.split(key, 3)
+            fixed = jax.vmap(env.reset_eval)(jax.random.split(k_fixed, episodes))
+            rand = jax.vmap(env.reset)(jax.random.split(k_random, episodes))
+            state = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), fixed, rand)
+
+            def body(carry, k):
+                state, ret, reached = carry
+                action = agent.act(agent_state, state.obs, k, jnp.int32(0), deterministic=True)
+                state = jax.vmap(env.step)(state, action)
+                reached = jnp.maximum(reached, state.metrics["success"])
+                return (state, ret + state.reward, reached), None
+
+            init = (state, jnp.zeros(2 * episodes), jnp.zeros(2 * episodes))
+            keys = jax.random.split(k_act, env.episode_length)
+            (_, ret, reached), _ = jax.lax.scan(body, init, keys)
+            return {
+                "success_eval_goal": jnp.mean(reached[:episodes]),
+                "success_random_goal": jnp.mean(reached[episodes:]),
+                "return_eval_goal": jnp.mean(ret[:episodes]),
+                "return_random_goal": jnp.mean(ret[episodes:]),
+            }
+
+        keys = jax.random.split(key, jax.tree.leaves(agents)[0].shape[0])
+        return jax.vmap(one_seed)(agents, keys)
+
+    def eval_key(self, env_steps: int) -> jax.Array:
+        """Evaluation's own key: independent of the training stream."""
+        base = jax.random.fold_in(jax.random.PRNGKey(self.config.seed), EVAL_SALT)
+        return jax.random.fold_in(base, env_steps)
+
+
+def _finite_or_raise(sums: dict, env_steps: int, last_good: int | None) -> None:
+    for key in LOSS_KEYS + ("q",):
+        if key in sums and not np.all(np.isfinite(sums[key])):
+            bad = [int(i) for i in np.flatnonzero(~np.isfinite(sums[key]))]
+            where = (
+                f"last good checkpoint at env step {last_good}"
+                if last_good is not None
+                else ("no checkpoint was written yet")
+            )
+            raise TrainingDiverged(
+                f"non-finite {key} in the interval ending at env step {env_steps} "
+                f"(seed {', '.join(map(str, bad))}); stopped, {where}"
+            )
+
+
+def _rows(config, env_steps, sums, evals, sps, wall):
+    rows = []
+    for s in range(config.seeds):
+        n_upd = float(sums["update_steps"][s])
+        eps = float(sums["episodes"][s])
+
+        def mean_update(k, s=s, n_upd=n_upd):
+            return float(sums[k][s]) / n_upd if (k in sums and n_upd > 0) else math.nan
+
+        rows.append(
+            {
+                "env_steps": env_steps,
+                "seed": config.seed + s,
+                **{k: float(v[s]) for k, v in evals.items()},
+                "train_return": float(sums["return_sum"][s]) / eps if eps else math.nan,
+                "train_success": float(sums["success_sum"][s]) / eps if eps else math.nan,
+                "critic_loss": mean_update("critic_loss"),
+                "actor_loss": mean_update("actor_loss"),
+                "alpha": mean_update("alpha"),
+                "q": mean_update("q"),
+                "updates": float(sums["updates"][s]),
+                "env_steps_per_s": sps,
+                "wall_s": wall,
+            }
+        )
+    return rows
+
+
+def make_train(config: TrainConfig, env=None, agent=None):
+    """``train(rng=None, run_dir=None, progress=False, log=print, steps=None) →
+    (TrainState, rows)``; ``steps`` overrides ``config.steps`` (same compiled programs).
+
+    Without ``run_dir`` nothing is written. With it: ``config.json``, ``metrics.csv``,
+    TensorBoard events and orbax checkpoints go there, and an existing checkpoint is resumed.
+    ``rng`` defaults to ``PRNGKey(config.seed)``; seed ``i`` uses ``split(rng, seeds)[i]``.
+    """
+    programs = Programs(config, env, agent)
+
+    def train(rng=None, run_dir=None, progress: bool = False, log=print, steps=None):
+        cfg = config if steps is None else dataclasses.replace(config, steps=steps)
+        rng = jax.random.PRNGKey(cfg.seed) if rng is None else rng
+        n_envs, total, per_interval = cfg.num_envs, cfg.train_steps, cfg.interval_steps
+        if total * n_envs != cfg.steps:
+            log(
+                f"steps {cfg.steps} rounded up to {total * n_envs} "
+                f"({total} training steps x {n_envs} envs)"
+            )
+        checkpointer = run_log = None
+        state = None
+        last_ckpt = None
+        t_compile = time.perf_counter()
+        if run_dir is not None:
+            run_dir = Path(run_dir)
+            run_dir.mkdir(parents=True, exist_ok=True)
+            checkpointer = Checkpointer(run_dir / "checkpoints")
+            last_ckpt = checkpointer.latest_step()
+            if last_ckpt is not None:
+                like = jax.eval_shape(programs.init, rng)
+                state, meta = checkpointer.restore(like, last_ckpt)
+                state = jax.device_put(state)
+                log(f"resumed {run_dir} from env step {meta['env_steps']}")
+            with open(run_dir / "config.json.tmp", "w") as f:
+                json.dump(cfg.to_dict(), f, indent=2)
+            os.replace(run_dir / "config.json.tmp", run_dir / "config.json")
+            from hlps_jax.logs import RunLog
+
+            run_log = RunLog(run_dir, None if last_ckpt is None else last_ckpt * n_envs)
+        if state is None:
+            state = programs.init(rng)
+        step = int(state.step)
+        interval, evaluate = programs.compiled(state)
+        log(f"compiled in {time.perf_counter() - t_compile:.1f} s")
+
+        rows_all = []
+        bar = _progress(progress, total * n_envs, step * n_envs)
+        t_start = time.perf_counter()
+        intervals_done = 0
+        try:
+            while step < total:
+                n = min((step // per_interval + 1) * per_interval, total) - step
+                t0 = time.perf_counter()
+                state, sums = interval(state, jnp.int32(n))
+                sums = jax.device_get(sums)
+                dt = time.perf_counter() - t0
+                step += n
+                env_steps = step * n_envs
+                _finite_or_raise(sums, env_steps, None if last_ckpt is None else last_ckpt * n_envs)
+                evals = jax.device_get(evaluate(state.seeds.agent, programs.eval_key(env_steps)))
+                sps = n * n_envs * cfg.seeds / dt
+                rows = _rows(cfg, env_steps, sums, evals, sps, time.perf_counter() - t_start)
+                rows_all += rows
+                intervals_done += 1
+                if run_log is not None:
+                    run_log.write(rows)
+                if checkpointer is not None and (
+                    intervals_done % cfg.checkpoint_every == 0 or step == total
+                ):
+                    checkpointer.save(step, state, {"env_steps": env_steps, "step": step})
+                    last_ckpt = step
+                success = np.mean([r["success_eval_goal"] for r in rows])
+                if bar is not None:
+                    bar.update(env_steps, sps, success)
+                else:
+                    log(
+                        f"env steps {env_steps:>9d}  {sps:8.0f} steps/s  "
+                        f"eval success {success:.2f} (mean of {cfg.seeds} seeds)"
+                    )
+        finally:
+            if bar is not None:
+                bar.close()
+            if run_log is not None:
+                run_log.close()
+        return state, rows_all
+
+    train.programs = programs
+    return train
+
+
+class _Bar:
+    def __init__(self, total, done):
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.progress = Progress(
+            TextColumn("[bold]train"),
+            BarColumn(),
+            TextColumn("{task.completed:,.0f}/{task.total:,.0f} env steps"),
+            TextColumn("{task.fields[sps]:>8,.0f} steps/s"),
+            TextColumn("success {task.fields[success]}"),
+            TimeRemainingColumn(),
+        )
+        self.progress.start()
+        self.task = self.progress.add_task("train", total=total, completed=done, sps=0, success="-")
+
+    def update(self, done, sps, success):
+        self.progress.update(self.task, completed=done, sps=sps, success=f"{success:.2f}")
+
+    def close(self):
+        self.progress.stop()
+
+
+def _progress(enabled, total, done):
+    return _Bar(total, done) if enabled else None
+
+
+def check_resumable(config: TrainConfig, run_dir: Path) -> None:
+    """Raise ``ValueError`` if ``run_dir`` holds a run whose configuration differs from
+    ``config`` in anything but ``steps``."""
+    path = run_dir / "config.json"
+    if not path.exists():
+        return
+    with open(path) as f:
+        saved = TrainConfig.from_dict(json.load(f))
+    diff = [k for k in changed_fields(saved, config) if k not in ("steps", "run", "runs_dir")]
+    if diff:
+        raise ValueError(
+            f"run {config.run_name!r} exists at {run_dir} with different {', '.join(diff)}; "
+            "allowed: the same options (any steps) to resume, or a new --run"
+        )
+
+
+def main(argv=None) -> int:
+    import envs
+
+    config, args = parse_args(argv, envs.names())
+    run_dir = Path(config.runs_dir) / config.run_name
+    try:
+        check_resumable(config, run_dir)
+        env = make_env(config)
+    except ValueError as err:
+        sys.stderr.write(f"python -m hlps_jax.train: error: {err}\n")
+        return 2
+    print(
+        f"task {config.task}  agent {config.agent}  seeds {config.seeds}  envs {config.num_envs}  "
+        f"updates/step {config.updates_per_step}  batch {config.batch_size}  run {run_dir}"
+    )
+    train = make_train(config, env)
+    try:
+        train(run_dir=run_dir, progress=not args.quiet and sys.stdout.isatty())
+    except TrainingDiverged as err:
+        sys.stderr.write(f"training stopped: {err}\n")
+        return 1
+    print(f"done: {run_dir / 'metrics.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

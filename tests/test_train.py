@@ -1,0 +1,237 @@
+"""hlps_jax.train: one program per interval (trace count), learning on the point task, vmapped
+seeds, bit-identical resume, atomic checkpoints, NaN stop, the command line, and a short
+``make train`` on the Ant maze."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from hlps_jax import checkpoint, train
+from hlps_jax.config import PRESETS, TrainConfig, with_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class CountingPoint(envs.PointEnv):
+    """The point task, counting how often ``step`` and ``reset`` are traced."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.step_traces = 0
+        self.reset_traces = 0
+
+    def step(self, state, action):
+        self.step_traces += 1
+        return super().step(state, action)
+
+    def reset_to(self, rng, start_xy, goal):
+        self.reset_traces += 1
+        return super().reset_to(rng, start_xy, goal)
+
+
+def point_config(**overrides):
+    cfg = with_overrides(TrainConfig(task="point"), PRESETS["point"])
+    return with_overrides(cfg, {"seeds": 2, "steps": 4000, **overrides})
+
+
+@pytest.fixture(scope="session")
+def point_run(tmp_path_factory):
+    """One compiled point trainer (2 seeds, 4 envs) and a run of 4000 env steps per seed."""
+    cfg = point_config()
+    env = CountingPoint(**cfg.env.options("point"))
+    fn = train.make_train(cfg, env)
+    logs = []
+    run_dir = tmp_path_factory.mktemp("point") / "run"
+    state, rows = fn(run_dir=run_dir, log=logs.append)
+    return {"cfg": cfg, "env": env, "train": fn, "state": state, "rows": rows, "dir": run_dir}
+
+
+def leaves_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
+
+
+def test_env_step_is_traced_once_per_program(point_run):
+    fn, env = point_run["train"], point_run["env"]
+    # one trace in the interval program, one in the evaluation program — for 2 intervals
+    assert env.step_traces == 2
+    fn(steps=4000 + 3 * 2000, log=lambda *_: None)  # three more intervals, no new trace
+    assert env.step_traces == 2
+
+
+def test_point_task_is_learned_within_the_budget(point_run):
+    rows = point_run["rows"]
+    assert [r["env_steps"] for r in rows] == [2000, 2000, 4000, 4000]
+    final = [r for r in rows if r["env_steps"] == 4000]
+    assert [r["seed"] for r in final] == [0, 1]
+    for r in final:
+        assert r["success_eval_goal"] >= 0.9 and r["success_random_goal"] >= 0.9, r
+        assert r["return_eval_goal"] > -14.0, r  # the straight path to (1.5, 1.5) costs ≈ −12
+        assert r["updates"] == 500 * 4 and np.isfinite(r["critic_loss"])
+    # the untrained policy, through the same compiled evaluation, does not reach the goal
+    programs = point_run["train"].programs
+    init = programs.init(jax.random.PRNGKey(0))
+    _, evaluate = programs.compiled(init)
+    before = jax.device_get(evaluate(init.seeds.agent, programs.eval_key(0)))
+    assert np.all(before["success_random_goal"] <= 0.3), before
+    assert np.all(before["return_eval_goal"] < max(r["return_eval_goal"] for r in final) - 5)
+
+
+def test_seeds_are_independent_learners(point_run):
+    state = point_run["state"]
+    w = jax.tree.leaves(state.seeds.agent.actor_params)[0]
+    assert w.shape[0] == 2 and not np.allclose(w[0], w[1])
+    assert not np.array_equal(state.seeds.buffer.data.obs[0], state.seeds.buffer.data.obs[1])
+    assert int(state.step) == 1000
+
+
+def test_outputs_of_a_run(point_run):
+    run_dir, cfg = point_run["dir"], point_run["cfg"]
+    with open(run_dir / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(int(r["env_steps"]), int(r["seed"])) for r in rows] == [
+        (2000, 0),
+        (2000, 1),
+        (4000, 0),
+        (4000, 1),
+    ]
+    assert float(rows[-1]["env_steps_per_s"]) > 0
+    assert TrainConfig.from_dict(json.load(open(run_dir / "config.json"))) == cfg
+    assert any(p.name.startswith("events.out.tfevents") for p in (run_dir / "tb").iterdir())
+    assert checkpoint.Checkpointer(run_dir / "checkpoints").all_steps() == [500, 1000]
+
+
+def test_resume_is_bit_identical_to_an_uninterrupted_run(point_run, tmp_path):
+    fn, quiet = point_run["train"], (lambda *_: None)
+    # stop mid-interval (1203 → 301 training steps), then resume the same run to 4000
+    fn(run_dir=tmp_path / "a", steps=1203, log=quiet)
+    resumed, rows = fn(run_dir=tmp_path / "a", steps=4000, log=quiet)
+    assert [r["env_steps"] for r in rows] == [2000, 2000, 4000, 4000]
+    assert leaves_equal(resumed, point_run["state"])
+    # the CSV holds the interrupted run's end row and then the resumed rows, no duplicates
+    with open(tmp_path / "a" / "metrics.csv") as f:
+        steps = [int(r["env_steps"]) for r in csv.DictReader(f)]
+    assert steps == [1204, 1204, 2000, 2000, 4000, 4000]
+
+
+def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path):
+    state = point_run["state"]
+    ckpt = checkpoint.Checkpointer(tmp_path / "ckpt")
+    ckpt.save(5, state, {"env_steps": 20})
+    # the record cannot be serialised: orbax fails after it has started writing step 6
+    with pytest.raises(TypeError, match="not JSON serializable"):
+        ckpt.save(6, state, {"env_steps": object()})
+    assert any(".orbax-checkpoint-tmp" in p.name for p in (tmp_path / "ckpt").iterdir())
+    fresh = checkpoint.Checkpointer(tmp_path / "ckpt")
+    assert fresh.latest_step() == 5
+    restored, meta = fresh.restore(jax.eval_shape(lambda: state))
+    assert meta == {"env_steps": 20} and leaves_equal(restored, state)
+
+
+def test_non_finite_loss_stops_the_run_and_keeps_the_last_checkpoint(tmp_path):
+    class NaNAfter(envs.PointEnv):
+        def step(self, state, action):
+            out = super().step(state, action)
+            bad = state.info["t"] >= 40  # NaN rewards from the 41st step of an episode
+            return out.replace(reward=jnp.where(bad, jnp.nan, out.reward))
+
+    cfg = point_config(seeds=1, steps=400, eval_every=100, learning_starts=0, eval_episodes=1)
+    cfg = with_overrides(cfg, {"env": {"episode_length": 200}})
+    fn = train.make_train(cfg, NaNAfter(episode_length=200))
+    with pytest.raises(train.TrainingDiverged, match="non-finite critic_loss.*env step 200"):
+        fn(run_dir=tmp_path / "nan", log=lambda *_: None)
+    assert checkpoint.Checkpointer(tmp_path / "nan" / "checkpoints").all_steps() == [25]
+
+
+def _cli(*args, cwd):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    return subprocess.run(
+        [sys.executable, "-m", "hlps_jax.train", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--task", "antmase"], "unknown task 'antmase'; allowed: antmaze"),
+        (["--agent", "ppo"], "unknown agent 'ppo'; allowed: sac, td3"),
+        (["--steps", "0"], "steps must be >= 1, got 0"),
+        (["--seeds", "-2"], "seeds must be >= 1, got -2"),
+        (["--batch-size", "512", "--buffer-size", "256"], "batch_size 512 is larger than"),
+        (["--num-envs", "x"], "argument --num-envs: invalid int value: 'x'"),
+        (["--sac.gamma", "1.5"], "sac.gamma must be in [0, 1), got 1.5"),
+    ],
+)
+def test_bad_command_lines_exit_with_one_line_and_write_nothing(args, message, tmp_path):
+    out = _cli(*args, "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
+    assert out.returncode == 2
+    errors = [line for line in out.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1 and message in errors[0], out.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_cli_refuses_to_resume_a_run_with_other_options(point_run, tmp_path):
+    runs = point_run["dir"].parent
+    out = _cli(
+        "--task",
+        "point",
+        "--run",
+        "run",
+        "--runs-dir",
+        str(runs),
+        "--batch-size",
+        "64",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 2 and "with different seeds, batch_size;" in out.stderr, out.stderr
+
+
+def test_make_train_end_to_end_on_the_ant_maze(tmp_path):
+    """The README's `make train` with a tiny budget: MJX Ant maze, flat SAC, 2 seeds."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    args = (
+        "--num-envs 2 --batch-size 32 --learning-starts 8 --eval-episodes 1 "
+        f"--env.episode-length 6 --sac.hidden 32,32 --runs-dir {tmp_path}"
+    )
+    out = subprocess.run(
+        [
+            "make",
+            "-s",
+            "train",
+            "TASK=antmaze",
+            "AGENT=sac",
+            "STEPS=15",
+            "SEEDS=2",
+            "RUN=e2e",
+            f"ARGS={args}",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "steps 15 rounded up to 16 (8 training steps x 2 envs)" in out.stdout
+    with open(tmp_path / "e2e" / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["env_steps"], r["seed"]) for r in rows] == [("16", "0"), ("16", "1")]
+    for r in rows:
+        assert np.isfinite(float(r["critic_loss"])) and float(r["updates"]) == 2 * 5
+        assert 0.0 <= float(r["success_eval_goal"]) <= 1.0
+    assert checkpoint.Checkpointer(tmp_path / "e2e" / "checkpoints").all_steps() == [8]
