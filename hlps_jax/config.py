@@ -102,6 +102,7 @@ class TrainConfig:
 
     def validate(self, task_names=None) -> None:
         """Raise ``ValueError`` with one line naming the bad value and what is allowed."""
+        _require_finite(self)
         if task_names is not None and self.task not in task_names:
             raise ValueError(f"unknown task {self.task!r}; allowed: {', '.join(task_names)}")
         if self.agent not in AGENTS:
@@ -145,6 +146,16 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         return _from_dict(cls, d)
+
+
+def _require_finite(config, prefix=""):
+    """Every float field of ``config`` (recursively) must be finite."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            _require_finite(value, f"{prefix}{f.name}.")
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{prefix}{f.name} must be a finite number, got {value}")
 
 
 def _from_dict(cls, d):

@@ -4,7 +4,7 @@ One compiled program per evaluation interval::
 
     interval(TrainState, n) = fori_loop_n( vmap_seeds( train_step ) )
     train_step = agent.act → env.step (vectorised, real auto-reset) → replay.insert
-                 → lax.cond(warm, scan_{updates_per_step}(agent.update), skip)
+                 → lax.cond(warm, agent.update × updates_per_step, skip)
 
 ``n`` is a traced argument, so the full intervals and the shorter last one (or the first one
 after a resume) share one program. Python runs only between intervals: evaluation (a second
@@ -26,6 +26,7 @@ Command line::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -142,7 +143,10 @@ class Programs:
     # --- one training step of one seed --------------------------------------------------
     def _update_metrics_shape(self, seed: SeedState):
         _, metrics = jax.eval_shape(
-            self.agent.update, seed.agent, seed.buffer, jax.random.PRNGKey(0)
+            functools.partial(self.agent.update, num_updates=1),
+            seed.agent,
+            seed.buffer,
+            jax.random.PRNGKey(0),
         )
         return metrics
 
@@ -158,11 +162,8 @@ class Programs:
         zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), self._update_metrics_shape(s))
 
         def learn(agent_state):
-            keys = jax.random.split(k_update, cfg.updates_per_step)
-            agent_state, m = jax.lax.scan(
-                lambda a, k: agent.update(a, buffer, k), agent_state, keys
-            )
-            return agent_state, jax.tree.map(jnp.mean, m), jnp.float32(cfg.updates_per_step)
+            agent_state, m = agent.update(agent_state, buffer, k_update, cfg.updates_per_step)
+            return agent_state, m, jnp.float32(cfg.updates_per_step)
 
         def wait(agent_state):
             return agent_state, zeros, jnp.float32(0.0)

@@ -7,8 +7,8 @@ compiled program) with pure methods over its own pytree state:
   ``lax.cond`` s under the seed ``vmap``).
 - ``transition(obs, action, next_state) → item``: what one env step writes to the replay
   buffer (leaves ``[N, ...]``).
-- ``update(state, buffer, key) → (state, metrics)``: one gradient step; the trainer scans it
-  ``updates_per_step`` times per training step.
+- ``update(state, buffer, key, num_updates) → (state, metrics)``: ``num_updates`` gradient
+  steps (the trainer passes ``updates_per_step``), metrics averaged over them.
 """
 
 from hlps_jax.agents.flat import FlatAgent

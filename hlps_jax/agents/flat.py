@@ -54,7 +54,16 @@ class FlatAgent:
             discount=1.0 - terminal,
         )
 
-    def update(self, state, buffer: replay.ReplayState, key: jax.Array):
+    def update(self, state, buffer: replay.ReplayState, key: jax.Array, num_updates: int = 1):
+        """``num_updates`` gradient steps on batches drawn in one go from ``buffer`` (one
+        gather of ``num_updates × batch_size`` transitions, then a scan); metrics are means."""
         k_sample, k_update = jax.random.split(key)
-        batch = jax.tree.map(lambda x: x[:, 0], replay.sample(buffer, k_sample, self.batch_size))
-        return self.module.update(state, batch, k_update)
+        n, b = num_updates, self.batch_size
+        batch = replay.sample(buffer, k_sample, n * b)
+        batch = jax.tree.map(lambda x: x[:, 0].reshape((n, b) + x.shape[2:]), batch)
+        state, metrics = jax.lax.scan(
+            lambda s, xs: self.module.update(s, xs[0], xs[1]),
+            state,
+            (batch, jax.random.split(k_update, n)),
+        )
+        return state, jax.tree.map(jnp.mean, metrics)

@@ -1,0 +1,202 @@
+"""make bench-train: flat SAC env steps/s *with learning* on ``antmaze``, hlps-jax's trainer
+against brax's own SAC trainer (``brax.training.agents.sac``) on the same env object, in the
+same run, at the same number of envs N, batch size, gradient updates per vectorised env step
+and network (3×256 ReLU); plus 1 vs S vmapped seeds.
+
+Both are timed on a chunk of training steps after compilation and warm-up, excluding
+evaluation: ours is one call of the compiled interval program; brax's is the ``training/sps``
+of its last training epoch (brax times each epoch around its pmapped scan).
+
+    python -m experiments.bench_train                      # CPU: N = 16, 256
+    python -m experiments.bench_train --envs 16,256,2048   # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import benchlib
+
+HIDDEN = (256, 256, 256)
+
+
+def _config(task, n, batch, updates, seeds, steps):
+    from hlps_jax.config import TrainConfig, with_overrides
+
+    return with_overrides(
+        TrainConfig(task=task, agent="sac"),
+        {
+            "num_envs": n,
+            "batch_size": batch,
+            "utd": updates / n,
+            "seeds": seeds,
+            "learning_starts": 0,
+            "buffer_size": max(64 * n, 2 * batch, 8192),
+            "steps": steps * n,
+            "sac": {"hidden": HIDDEN},
+            "env": {"xy_noise": 0.1},
+        },
+    )
+
+
+def measure_ours(env, task, n, batch, updates, seeds, steps) -> dict:
+    """Env steps/s (all seeds together) of the compiled interval program."""
+    from hlps_jax.train import Programs
+
+    cfg = _config(task, n, batch, updates, seeds, steps)
+    assert cfg.updates_per_step == updates
+    programs = Programs(cfg, env)
+    t0 = time.perf_counter()
+    state = programs.init(jax.random.PRNGKey(0))
+    interval, _ = programs.compiled(state)
+    state, _ = interval(state, jnp.int32(max(2, batch // n + 1)))  # warm-up: buffer ≥ batch
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, sums = interval(state, jnp.int32(steps))
+    jax.block_until_ready(sums)
+    dt = time.perf_counter() - t0
+    assert np.all(np.isfinite(sums["critic_loss"])), "non-finite loss in the benchmark"
+    return {"sps": steps * n * seeds / dt, "compile_s": compile_s, "timed_s": dt}
+
+
+def measure_brax(env, n, batch, updates, steps, episode_length) -> dict:
+    """brax SAC's ``training/sps`` of its last epoch (same env object, N, batch, updates)."""
+    if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.10; one device suffices
+        jax.device_put_replicated = lambda x, devices: jax.tree.map(
+            lambda a: jax.device_put(jnp.stack([a] * len(devices)), devices[0]), x
+        )
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as sac_train
+
+    metrics = []
+    t0 = time.perf_counter()
+    sac_train.train(
+        environment=env,
+        num_timesteps=3 * steps * n,  # num_evals=4 → 3 epochs of `steps` training steps
+        episode_length=episode_length,
+        num_envs=n,
+        num_eval_envs=1,
+        batch_size=batch,
+        grad_updates_per_step=updates,
+        min_replay_size=batch,
+        max_replay_size=max(64 * n, 2 * batch, 8192),
+        num_evals=4,
+        learning_rate=2e-4,
+        discounting=0.99,
+        network_factory=functools.partial(
+            sac_networks.make_sac_networks, hidden_layer_sizes=HIDDEN
+        ),
+        progress_fn=lambda step, m: metrics.append(m),
+    )
+    sps = [m["training/sps"] for m in metrics if "training/sps" in m]
+    return {"sps": sps[-1], "all_epochs_sps": sps, "total_s": time.perf_counter() - t0}
+
+
+def main(argv=None) -> None:
+    import envs
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="antmaze", choices=[t for t in envs.names()])
+    parser.add_argument("--envs", default="16,256", help="comma list of N")
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--updates", type=int, default=8, help="gradient updates per env step")
+    parser.add_argument("--steps", type=int, default=40, help="timed training steps")
+    parser.add_argument("--seeds", type=int, default=10, help="S for the 1-vs-S seed row")
+    parser.add_argument("--seeds-envs", type=int, default=16, help="N for the seed rows")
+    parser.add_argument("--no-brax", action="store_true")
+    parser.add_argument("--episode-length", type=int, default=500)
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--tag", default="")
+    args = parser.parse_args(argv)
+    try:
+        ns = [int(x) for x in args.envs.split(",") if x]
+    except ValueError:
+        parser.error(f"--envs must be comma-separated integers, got {args.envs!r}")
+    if not ns or min(ns) < 1 or args.steps < 1 or args.seeds < 1 or args.updates < 1:
+        parser.error("--envs, --steps, --seeds and --updates must be >= 1")
+
+    env = envs.make(args.task, episode_length=args.episode_length)
+    rows, single = [], {}
+    for n in ns:
+        ours = single[n] = measure_ours(env, args.task, n, args.batch, args.updates, 1, args.steps)
+        row = {
+            "what": "1 seed",
+            "n": n,
+            "ours_sps": ours["sps"],
+            "ours_compile_s": ours["compile_s"],
+        }
+        if not args.no_brax:
+            try:
+                brax = measure_brax(
+                    env, n, args.batch, args.updates, args.steps, args.episode_length
+                )
+                row.update(
+                    brax_sps=brax["sps"],
+                    ratio=ours["sps"] / brax["sps"],
+                    brax_epochs_sps=brax["all_epochs_sps"],
+                )
+            except Exception as err:  # report, keep measuring
+                row["brax_error"] = f"{type(err).__name__}: {err}"[:300]
+        rows.append(row)
+        print(row, flush=True)
+        _write(args, rows, partial=True)
+    n = args.seeds_envs
+    one = single.get(n) or measure_ours(env, args.task, n, args.batch, args.updates, 1, args.steps)
+    many = measure_ours(env, args.task, n, args.batch, args.updates, args.seeds, args.steps)
+    rows.append(
+        {
+            "what": f"{args.seeds} seeds vs 1",
+            "n": n,
+            "ours_sps": many["sps"],
+            "ours_compile_s": many["compile_s"],
+            "one_seed_sps": one["sps"],
+            "seed_ratio": many["sps"] / one["sps"],
+        }
+    )
+    print(rows[-1], flush=True)
+
+    print(
+        f"\nflat SAC with learning on {args.task}: batch {args.batch}, {args.updates} updates per "
+        f"env step, {HIDDEN} networks, env steps/s ({jax.devices()[0].device_kind})"
+    )
+    benchlib.print_table(
+        rows,
+        [
+            ("what", "run", "s"),
+            ("n", "N", "d"),
+            ("ours_sps", "hlps-jax", ",.0f"),
+            ("brax_sps", "brax SAC", ",.0f"),
+            ("ratio", "x brax", ".2f"),
+            ("one_seed_sps", "1 seed", ",.0f"),
+            ("seed_ratio", "x 1 seed", ".2f"),
+            ("ours_compile_s", "compile s", ".1f"),
+        ],
+    )
+    print("wrote", _write(args, rows, partial=False))
+
+
+def _write(args, rows, partial: bool):
+    """The JSON record (rewritten after every row, so a time-out keeps the rows so far)."""
+    record = {
+        "benchmark": "train",
+        "task": args.task,
+        "batch": args.batch,
+        "updates_per_step": args.updates,
+        "timed_steps": args.steps,
+        "hidden": HIDDEN,
+        "partial": partial,
+        "rows": rows,
+        "environment": benchlib.environment(),
+    }
+    return benchlib.write_json("train", record, args.out, args.tag)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,203 @@
+"""hlps_jax.config: the generated command line (defaults → task preset → flags), derived
+schedule properties, dict round-trips, ``changed_fields``, and one-line exit-2 errors for
+every invalid value."""
+
+import dataclasses
+import json
+
+import pytest
+
+from hlps_jax.config import PRESETS, TrainConfig, changed_fields, parse_args, with_overrides
+from hlps_jax.sac import SACConfig
+from hlps_jax.td3 import TD3Config
+
+TASKS = ("antmaze", "antpush", "point")
+
+
+def parse(flags=""):
+    """The config for a command line given as one string."""
+    return parse_args(flags.split(), TASKS)[0]
+
+
+def test_no_flags_gives_defaults():
+    config, args = parse_args([], TASKS)
+    assert config == TrainConfig()
+    assert config.sac == SACConfig() and config.td3 == TD3Config()
+    assert args.quiet is False
+
+
+def test_flags_set_nested_fields():
+    config = parse(
+        "--num-envs 64 --sac.actor-lr 3e-4 --sac.hidden 128,128 --env.xy-noise 0 "
+        "--sac.target-entropy none --env.random-start false"
+    )
+    assert config.num_envs == 64
+    assert config.sac.actor_lr == 3e-4
+    assert config.sac.hidden == (128, 128)
+    assert config.env.xy_noise == 0.0
+    assert config.sac.target_entropy is None
+    assert config.env.random_start is False
+    # Everything else keeps its default.
+    assert changed_fields(TrainConfig(), config) == [
+        "num_envs",
+        "env.xy_noise",
+        "env.random_start",
+        "sac.hidden",
+        "sac.actor_lr",
+    ]
+
+
+@pytest.mark.parametrize(
+    "text, want",
+    [("true", True), ("YES", True), ("1", True), ("off", False), ("0", False), ("False", False)],
+)
+def test_bool_flag_spellings(text, want):
+    assert parse(f"--env.image {text}").env.image is want
+
+
+def test_optional_float_and_int_list_flags():
+    config = parse("--sac.target-entropy -3.5 --td3.hidden 16 --agent td3")
+    assert config.sac.target_entropy == -3.5
+    assert config.td3.hidden == (16,) and isinstance(config.td3.hidden, tuple)
+    assert config.agent == "td3"
+
+
+def test_point_preset_applied_before_flags():
+    preset = PRESETS["point"]
+    config = parse("--task point")
+    assert config.task == "point"
+    for key in ("num_envs", "batch_size", "learning_starts", "eval_every", "steps"):
+        assert getattr(config, key) == preset[key]
+    assert config.sac.hidden == preset["sac"]["hidden"] == (64, 64)
+    assert config.td3.hidden == preset["td3"]["hidden"]
+    # The preset only replaces its own fields of the nested configs.
+    assert config.sac.actor_lr == SACConfig().actor_lr
+
+
+def test_flag_overrides_preset():
+    config = parse("--task point --num-envs 8 --sac.hidden 32 --sac.actor-lr 1e-3")
+    assert config.num_envs == 8
+    assert config.sac.hidden == (32,)
+    assert config.sac.actor_lr == 1e-3
+    assert config.batch_size == PRESETS["point"]["batch_size"]  # untouched preset field
+    assert config.td3.hidden == PRESETS["point"]["td3"]["hidden"]
+
+
+def test_preset_not_applied_to_other_tasks():
+    assert parse("--task antpush") == dataclasses.replace(TrainConfig(), task="antpush")
+
+
+@pytest.mark.parametrize(
+    "utd, num_envs, want", [(1.0, 16, 16), (0.25, 16, 4), (0.01, 16, 1), (0.3, 5, 2), (2.0, 3, 6)]
+)
+def test_updates_per_step(utd, num_envs, want):
+    assert TrainConfig(utd=utd, num_envs=num_envs).updates_per_step == want
+
+
+@pytest.mark.parametrize("steps, num_envs, want", [(10, 4, 3), (8, 4, 2), (1, 16, 1), (17, 16, 2)])
+def test_train_steps_rounds_up(steps, num_envs, want):
+    assert TrainConfig(steps=steps, num_envs=num_envs).train_steps == want
+
+
+@pytest.mark.parametrize(
+    "eval_every, num_envs, want", [(2000, 16, 125), (25_000, 16, 1562), (5, 16, 1), (10, 4, 2)]
+)
+def test_interval_steps(eval_every, num_envs, want):
+    assert TrainConfig(eval_every=eval_every, num_envs=num_envs).interval_steps == want
+
+
+@pytest.mark.parametrize("buffer, num_envs, want", [(1_000_000, 16, 62_500), (100, 3, 33)])
+def test_capacity_per_env(buffer, num_envs, want):
+    assert TrainConfig(buffer_size=buffer, num_envs=num_envs).capacity_per_env == want
+
+
+def test_run_name_defaults_to_task_and_agent():
+    assert TrainConfig(task="point", agent="td3").run_name == "point_td3"
+    assert TrainConfig(run="mine").run_name == "mine"
+
+
+def test_dict_round_trip_preserves_tuples_and_none():
+    config = with_overrides(
+        TrainConfig(),
+        {
+            "task": "point",
+            "sac": {"hidden": (7, 9), "target_entropy": None},
+            "td3": {"hidden": (5,)},
+            "env": {"random_start": False},
+        },
+    )
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    through_json = TrainConfig.from_dict(json.loads(json.dumps(config.to_dict())))
+    assert through_json == config
+    assert type(through_json.sac.hidden) is tuple and through_json.sac.hidden == (7, 9)
+    assert type(through_json.td3.hidden) is tuple
+    assert through_json.sac.target_entropy is None
+
+
+def test_from_dict_missing_keys_keep_defaults():
+    assert TrainConfig.from_dict({"seeds": 3, "sac": {"gamma": 0.9}}) == with_overrides(
+        TrainConfig(), {"seeds": 3, "sac": {"gamma": 0.9}}
+    )
+
+
+def test_changed_fields_lists_dotted_names_in_field_order():
+    base = TrainConfig()
+    other = with_overrides(
+        base, {"seeds": 2, "td3": {"tau": 0.1}, "env": {"xy_noise": 0.0}, "sac": {"hidden": (1,)}}
+    )
+    assert changed_fields(base, other) == ["seeds", "env.xy_noise", "sac.hidden", "td3.tau"]
+    assert changed_fields(other, base) == ["seeds", "env.xy_noise", "sac.hidden", "td3.tau"]
+    assert changed_fields(base, TrainConfig()) == []
+
+
+@pytest.mark.parametrize(
+    "argv, allowed",
+    [
+        ("--task nope", "allowed: antmaze, antpush, point"),
+        ("--agent ppo", "allowed: sac, td3"),
+        ("--steps 0", ">= 1"),
+        ("--steps=-5", ">= 1"),
+        ("--seeds 0", ">= 1"),
+        ("--seeds=-1", ">= 1"),
+        ("--num-envs 1 --buffer-size 300 --batch-size 512", "allowed: batch_size <= buffer_size"),
+        ("--num-envs 16 --buffer-size 20 --batch-size 8", "allowed: buffer_size >= 2 * num_envs"),
+        ("--env.xy-noise=-0.5", ">= 0"),
+        ("--env.random-start maybe", "expected true or false"),
+        ("--sac.hidden 64,x", "expected comma-separated integers"),
+        ("--utd 0", "> 0"),
+        ("--env.reward shaped", "allowed: dense, sparse"),
+        ("--sac.gamma 1.0", "[0, 1)"),
+        ("--sac.hidden 0,64", "positive layer widths"),
+        ("--agent td3 --td3.policy-delay 0", ">= 1"),
+        ("--run a/b", "allowed a plain directory name"),
+        ("--num-envs many", "invalid int value"),
+    ],
+)
+def test_invalid_values_exit_2_with_one_line(argv, allowed, capsys):
+    with pytest.raises(SystemExit) as exc:
+        parse_args(argv.split(), TASKS)
+    assert exc.value.code == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1 and err.endswith("\n"), err
+    assert "error" in lines[0] and allowed in lines[0], lines[0]
+
+
+@pytest.mark.parametrize(
+    "flag", ["--utd", "--sac.actor-lr", "--sac.init-alpha", "--env.xy-noise", "--td3.critic-lr"]
+)
+def test_infinite_values_are_rejected(flag, capsys):
+    with pytest.raises(SystemExit) as exc:
+        parse_args(f"--agent td3 {flag} inf".split() if "td3" in flag else [flag, "inf"], TASKS)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1 and "finite" in err
+
+
+def test_batch_size_equal_to_buffer_is_allowed():
+    config = parse("--num-envs 2 --buffer-size 64 --batch-size 64")
+    assert config.capacity_per_env == 32
+
+
+def test_buffer_of_exactly_two_steps_per_env_is_allowed():
+    assert parse("--num-envs 16 --buffer-size 32 --batch-size 8").capacity_per_env == 2
