@@ -11,7 +11,7 @@ SEEDS  ?= 1
 RUN    ?=
 ARGS   ?=
 
-.PHONY: install test bench bench-gp bench-env check-walls train lint clean
+.PHONY: install test bench bench-gp bench-env bench-train check-walls train lint clean
 
 install: $(STAMP)
 
@@ -24,13 +24,16 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
-bench: bench-gp bench-env
+bench: bench-gp bench-env bench-train
 
 bench-gp: $(STAMP)
 	$(PY) -m experiments.bench_gp
 
 bench-env: $(STAMP)
 	$(PY) -m experiments.bench_env
+
+bench-train: $(STAMP)
+	$(PY) -m experiments.bench_train
 
 check-walls: $(STAMP)
 	$(PY) -m experiments.check_walls

@@ -29,3 +29,19 @@ def test_readme_example_runs_and_is_consistent():
     )
     # The online loop reproduces the scanned filter.
     np.testing.assert_allclose(namespace["state"].z_mean, namespace["z_online"][2], atol=1e-5)
+
+
+def test_readme_training_example_runs_and_learns():
+    text = (ROOT / "README.md").read_text()
+    block = next(b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "make_train" in b)
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102
+    rows = namespace["rows"]
+    assert [(r["env_steps"], r["seed"]) for r in rows] == [
+        (2000, 0),
+        (2000, 1),
+        (4000, 0),
+        (4000, 1),
+    ]
+    assert all(r["success_random_goal"] >= 0.8 for r in rows[2:]), rows
+    assert namespace["buffer"].capacity == 1000 and namespace["learner"].steps == 0
