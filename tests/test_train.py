@@ -235,3 +235,13 @@ def test_make_train_end_to_end_on_the_ant_maze(tmp_path):
         assert np.isfinite(float(r["critic_loss"])) and float(r["updates"]) == 2 * 5
         assert 0.0 <= float(r["success_eval_goal"]) <= 1.0
     assert checkpoint.Checkpointer(tmp_path / "e2e" / "checkpoints").all_steps() == [8]
+
+
+def test_flat_td3_learns_the_point_task_through_the_same_loop():
+    cfg = point_config(agent="td3", seeds=1)
+    state, rows = train.make_train(cfg)(log=lambda *_: None)
+    final = rows[-1]
+    assert final["env_steps"] == 4000 and np.isnan(final["alpha"])  # TD3 reports no α
+    assert final["success_eval_goal"] >= 0.9 and final["success_random_goal"] >= 0.8, final
+    # updates start on the step that reaches learning_starts (500): steps 124..999, 4 each
+    assert int(state.seeds.agent.steps[0]) == (1000 - 124) * 4
