@@ -51,14 +51,19 @@ class VmapAutoReset(Wrapper):
                 (stepped.pipeline_state, stepped.obs, stepped.info),
             )
 
-        # Resets are computed only on steps where some episode ended (a vmap over seeds
-        # outside turns this into a select, which is still correct).
-        pipeline_state, obs, new_info = jax.lax.cond(
-            jnp.any(done),
-            with_resets,
-            lambda s: (s.pipeline_state, s.obs, s.info),
-            stepped,
-        )
+        # On the CPU, resets are computed only on steps where some episode ended (a vmap over
+        # seeds outside turns this into a select, which is still correct). On accelerators a
+        # conditional reads its predicate back to the host every step, so the reset is
+        # computed every step and selected (MuJoCo Playground's full_reset does the same).
+        if jax.default_backend() == "cpu":
+            pipeline_state, obs, new_info = jax.lax.cond(
+                jnp.any(done),
+                with_resets,
+                lambda s: (s.pipeline_state, s.obs, s.info),
+                stepped,
+            )
+        else:
+            pipeline_state, obs, new_info = with_resets(stepped)
         new_info = dict(new_info)
         new_info["final_obs"] = stepped.obs
         return stepped.replace(pipeline_state=pipeline_state, obs=obs, info=new_info)

@@ -39,6 +39,7 @@ def _config(task, n, batch, updates, seeds, steps):
             "learning_starts": 0,
             "buffer_size": max(64 * n, 2 * batch, 8192),
             "steps": steps * n,
+            "eval_every": steps * n,  # one interval = the timed chunk (the fixed-length program)
             "sac": {"hidden": HIDDEN},
             "env": {"xy_noise": 0.1},
         },
@@ -55,11 +56,11 @@ def measure_ours(env, task, n, batch, updates, seeds, steps) -> dict:
     t0 = time.perf_counter()
     state = programs.init(jax.random.PRNGKey(0))
     interval, _ = programs.compiled(state)
-    state, _ = interval(state, jnp.int32(max(2, batch // n + 1)))  # warm-up: buffer ≥ batch
+    state, _ = interval(state, steps)  # warm-up interval, same program
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    state, sums = interval(state, jnp.int32(steps))
+    state, sums = interval(state, steps)
     jax.block_until_ready(sums)
     dt = time.perf_counter() - t0
     assert np.all(np.isfinite(sums["critic_loss"])), "non-finite loss in the benchmark"
@@ -111,6 +112,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", type=int, default=10, help="S for the 1-vs-S seed row")
     parser.add_argument("--seeds-envs", type=int, default=16, help="N for the seed rows")
     parser.add_argument("--no-brax", action="store_true")
+    parser.add_argument("--no-seed-rows", action="store_true", help="skip the 1 vs S seeds row")
     parser.add_argument("--episode-length", type=int, default=500)
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
@@ -147,20 +149,21 @@ def main(argv=None) -> None:
         rows.append(row)
         print(row, flush=True)
         _write(args, rows, partial=True)
-    n = args.seeds_envs
-    one = single.get(n) or measure_ours(env, args.task, n, args.batch, args.updates, 1, args.steps)
-    many = measure_ours(env, args.task, n, args.batch, args.updates, args.seeds, args.steps)
-    rows.append(
-        {
-            "what": f"{args.seeds} seeds vs 1",
-            "n": n,
-            "ours_sps": many["sps"],
-            "ours_compile_s": many["compile_s"],
-            "one_seed_sps": one["sps"],
-            "seed_ratio": many["sps"] / one["sps"],
-        }
-    )
-    print(rows[-1], flush=True)
+    if not args.no_seed_rows:
+        n, b, u = args.seeds_envs, args.batch, args.updates
+        one = single.get(n) or measure_ours(env, args.task, n, b, u, 1, args.steps)
+        many = measure_ours(env, args.task, n, b, u, args.seeds, args.steps)
+        rows.append(
+            {
+                "what": f"{args.seeds} seeds vs 1",
+                "n": n,
+                "ours_sps": many["sps"],
+                "ours_compile_s": many["compile_s"],
+                "one_seed_sps": one["sps"],
+                "seed_ratio": many["sps"] / one["sps"],
+            }
+        )
+        print(rows[-1], flush=True)
 
     print(
         f"\nflat SAC with learning on {args.task}: batch {args.batch}, {args.updates} updates per "

@@ -2,15 +2,17 @@
 
 One compiled program per evaluation interval::
 
-    interval(TrainState, n) = fori_loop_n( vmap_seeds( train_step ) )
+    interval(TrainState) = scan_n( vmap_seeds( train_step ) )
     train_step = agent.act → env.step (vectorised, real auto-reset) → replay.insert
-                 → lax.cond(warm, agent.update × updates_per_step, skip)
+                 → branch(warm, agent.update × updates_per_step, skip)
 
-``n`` is a traced argument, so the full intervals and the shorter last one (or the first one
-after a resume) share one program. Python runs only between intervals: evaluation (a second
-compiled program), logging and checkpoints. The train state is donated, so the replay
-buffers are updated in place. Seeds are a ``vmap`` over everything but the step counter,
-which stays unbatched so that warm-up switches remain real conditionals.
+A shorter last interval (or the first one after a resume) runs the same step in a
+``fori_loop`` program with a traced bound, compiled only when a run needs it. Python runs
+only between intervals: evaluation (a second compiled program), logging and checkpoints.
+The train state is donated, so the replay buffers are updated in place. Seeds are a
+``vmap`` over everything but the step counter, which stays unbatched so that warm-up
+switches remain real conditionals on the CPU (:func:`hlps_jax.control.branch`; on
+accelerators they become selects).
 
 Bit-identical resume: the training stream depends only on the train state (agent, buffers,
 env states, per-seed keys, step), never on how the steps are split into calls, and
@@ -44,6 +46,7 @@ from hlps_jax import replay
 from hlps_jax.agents import FlatAgent
 from hlps_jax.checkpoint import Checkpointer
 from hlps_jax.config import TrainConfig, changed_fields, parse_args
+from hlps_jax.control import branch
 
 EVAL_SALT = 0x0E7A1
 LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss")
@@ -104,17 +107,34 @@ class Programs:
         self.wrapped = envs.VmapAutoReset(self.env)
         self.init = jax.jit(self._init)
         self.interval = jax.jit(self._interval, donate_argnums=0)
+        self.interval_full = jax.jit(self._interval_full, donate_argnums=0)
         self.evaluate = jax.jit(self._evaluate)
-        self._compiled = None
+        self._full = self._partial = self._evaluate_compiled = None
 
     def compiled(self, state: TrainState):
-        """Ahead-of-time compiled ``(interval, evaluate)`` for states like ``state``; compiled
-        once per :class:`Programs` and reused by every later call."""
-        if self._compiled is None:
-            interval = self.interval.lower(state, jnp.int32(1)).compile()
-            evaluate = self.evaluate.lower(state.seeds.agent, self.eval_key(0)).compile()
-            self._compiled = (interval, evaluate)
-        return self._compiled
+        """Ahead-of-time compiled ``(run_interval, evaluate)`` for states like ``state``,
+        compiled once per :class:`Programs` and reused by every later call.
+
+        ``run_interval(state, n)`` runs a full interval (``n == interval_steps``, the common
+        case) as a fixed-length ``scan``, which XLA can schedule without reading a loop bound
+        back from the device; any other ``n`` (the last interval of a run, the first after a
+        resume) goes to a ``fori_loop`` program with a traced bound, compiled on first use.
+        Both run the same step function, so the split never changes the result.
+        """
+        if self._full is None:
+            self._full = self.interval_full.lower(state).compile()
+            self._evaluate_compiled = self.evaluate.lower(
+                state.seeds.agent, self.eval_key(0)
+            ).compile()
+
+        def run_interval(state, n: int):
+            if n == self.config.interval_steps:
+                return self._full(state)
+            if self._partial is None:
+                self._partial = self.interval.lower(state, jnp.int32(1)).compile()
+            return self._partial(state, jnp.int32(n))
+
+        return run_interval, self._evaluate_compiled
 
     # --- init ---------------------------------------------------------------------------
     def _init_seed(self, key: jax.Array) -> SeedState:
@@ -168,9 +188,9 @@ class Programs:
         def wait(agent_state):
             return agent_state, zeros, jnp.float32(0.0)
 
-        # `step` is unbatched under the seed vmap, so this stays a real conditional.
+        # `step` is unbatched under the seed vmap, so on the CPU this stays a real conditional.
         warm = env_steps + n >= cfg.learning_starts
-        agent_state, update_metrics, n_updates = jax.lax.cond(warm, learn, wait, s.agent)
+        agent_state, update_metrics, n_updates = branch(warm, learn, wait, s.agent)
 
         done = next_state.done
         ret = s.episode_return + next_state.reward
@@ -193,7 +213,7 @@ class Programs:
         )
         return new, out
 
-    def _interval(self, state: TrainState, n_steps: jax.Array):
+    def _interval_body(self, state: TrainState):
         step_all = jax.vmap(self._seed_step, in_axes=(None, 0))
         # Per-seed sums of the update metrics and episode counters (shapes known without
         # tracing the env step a second time).
@@ -201,13 +221,24 @@ class Programs:
         keys = [*self._update_metrics_shape(one_seed), *STEP_COUNTERS]
         acc0 = {k: jnp.zeros(self.config.seeds, jnp.float32) for k in keys}
 
-        def body(_, carry):
+        def body(carry):
             state, acc = carry
             seeds, out = step_all(state.step, state.seeds)
             acc = jax.tree.map(lambda a, o: a + o.astype(jnp.float32), acc, out)
             return state.replace(step=state.step + 1, seeds=seeds), acc
 
-        return jax.lax.fori_loop(0, n_steps, body, (state, acc0))
+        return body, acc0
+
+    def _interval(self, state: TrainState, n_steps: jax.Array):
+        body, acc0 = self._interval_body(state)
+        return jax.lax.fori_loop(0, n_steps, lambda _, c: body(c), (state, acc0))
+
+    def _interval_full(self, state: TrainState):
+        body, acc0 = self._interval_body(state)
+        carry, _ = jax.lax.scan(
+            lambda c, _: (body(c), None), (state, acc0), None, length=self.config.interval_steps
+        )
+        return carry
 
     # --- evaluation -----------------------------------------------------------------------
     def _evaluate(self, agents, key: jax.Array):
@@ -341,7 +372,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
             while step < total:
                 n = min((step // per_interval + 1) * per_interval, total) - step
                 t0 = time.perf_counter()
-                state, sums = interval(state, jnp.int32(n))
+                state, sums = interval(state, n)
                 sums = jax.device_get(sums)
                 dt = time.perf_counter() - t0
                 step += n

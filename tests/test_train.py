@@ -67,6 +67,10 @@ def test_env_step_is_traced_once_per_program(point_run):
     assert env.step_traces == 2
     fn(steps=4000 + 3 * 2000, log=lambda *_: None)  # three more intervals, no new trace
     assert env.step_traces == 2
+    # a shorter interval (end of a run, first after a resume) adds one program, once
+    fn(steps=11_000, log=lambda *_: None)
+    fn(steps=12_500, log=lambda *_: None)
+    assert env.step_traces == 3
 
 
 def test_point_task_is_learned_within_the_budget(point_run):

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from hlps_jax import replay, sac, td3
+from hlps_jax.control import branch
 from hlps_jax.types import Transition
 
 LEARNERS = {"sac": sac, "td3": td3}
@@ -42,7 +43,7 @@ class FlatAgent:
         def policy(_):
             return self.module.act(state, obs, key)
 
-        return jax.lax.cond(env_steps < self.random_steps, uniform, policy, None)
+        return branch(env_steps < self.random_steps, uniform, policy, None)
 
     def transition(self, obs, action, next_state) -> Transition:
         terminal = next_state.info.get("terminal", jnp.zeros_like(next_state.reward))
