@@ -78,6 +78,16 @@ class Critic(nn.Module):
         return q[..., 0]
 
 
+def action_bounds(low, high) -> tuple[jax.Array, jax.Array]:
+    """Validated float32 bounds ``[A]``: 1-d, equal shapes, ``low < high``."""
+    low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
+    if low.ndim != 1 or low.shape != high.shape:
+        raise ValueError(f"action bounds must be 1-d of equal shape, got {low.shape}, {high.shape}")
+    if not bool(jnp.all(low < high)):
+        raise ValueError(f"action bounds need low < high elementwise, got {low}, {high}")
+    return low, high
+
+
 def scale_action(unit: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
     """Map ``[-1, 1]`` to ``[low, high]`` (elementwise)."""
     return low + 0.5 * (unit + 1.0) * (high - low)

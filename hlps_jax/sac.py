@@ -102,12 +102,7 @@ def create(
 ) -> SACState:
     """Initialise a learner for observations ``[obs_size]`` and actions in ``[low, high]``."""
     config.validate()
-    action_low = jnp.asarray(action_low, jnp.float32)
-    action_high = jnp.asarray(action_high, jnp.float32)
-    if action_low.ndim != 1 or action_low.shape != action_high.shape:
-        raise ValueError(
-            f"action bounds must be 1-d of equal shape, got {action_low.shape}, {action_high.shape}"
-        )
+    action_low, action_high = networks.action_bounds(action_low, action_high)
     action_size = action_low.shape[0]
     actor, critic = _modules(config, action_size)
     k_actor, k_critic = jax.random.split(key)

@@ -190,3 +190,12 @@ def test_gaussian_actor_log_std_always_within_bounds(rng):
     log_std = np.asarray(log_std)
     assert np.all(log_std >= networks.LOG_STD_MIN) and np.all(log_std <= networks.LOG_STD_MAX)
     assert np.any(log_std == networks.LOG_STD_MAX) and np.any(log_std == networks.LOG_STD_MIN)
+
+
+def test_action_bounds_are_validated():
+    low, high = networks.action_bounds([-1, -20], [1, 20])
+    assert low.dtype == jnp.float32 and high.tolist() == [1.0, 20.0]
+    with pytest.raises(ValueError, match="1-d of equal shape"):
+        networks.action_bounds([-1.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="low < high"):
+        networks.action_bounds([1.0], [1.0])
