@@ -79,11 +79,16 @@ class Critic(nn.Module):
 
 
 def action_bounds(low, high) -> tuple[jax.Array, jax.Array]:
-    """Validated float32 bounds ``[A]``: 1-d, equal shapes, ``low < high``."""
+    """Validated float32 bounds ``[A]``: 1-d, equal shapes, and ``low < high`` where the
+    values are concrete (inside ``jit`` only the shapes can be checked)."""
     low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
     if low.ndim != 1 or low.shape != high.shape:
         raise ValueError(f"action bounds must be 1-d of equal shape, got {low.shape}, {high.shape}")
-    if not bool(jnp.all(low < high)):
+    try:
+        ordered = bool(jnp.all(low < high))
+    except jax.errors.ConcretizationTypeError:  # traced (under jit): only shapes are known
+        ordered = True
+    if not ordered:
         raise ValueError(f"action bounds need low < high elementwise, got {low}, {high}")
     return low, high
 

@@ -199,3 +199,6 @@ def test_action_bounds_are_validated():
         networks.action_bounds([-1.0], [1.0, 2.0])
     with pytest.raises(ValueError, match="low < high"):
         networks.action_bounds([1.0], [1.0])
+    # under jit the values are traced: shapes are still checked, the bounds pass through
+    traced = jax.jit(lambda lo: networks.action_bounds(lo, lo + 1.0)[1])(jnp.zeros(2))
+    assert traced.tolist() == [1.0, 1.0]
