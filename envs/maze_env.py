@@ -25,6 +25,16 @@ REWARDS = ("dense", "sparse")
 VIEW = 5  # top-down view: VIEW × VIEW cells of size S, 3 channels
 
 
+def check_task_options(reward: str, xy_noise: float, episode_length: int | None) -> None:
+    """The options every task shares: raise ``ValueError`` naming the bad one."""
+    if reward not in REWARDS:
+        raise ValueError(f"reward {reward!r}: allowed {REWARDS}")
+    if not xy_noise >= 0:
+        raise ValueError(f"xy_noise must be >= 0, got {xy_noise}")
+    if episode_length is not None and int(episode_length) < 1:
+        raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+
+
 def _tent(u: jax.Array) -> jax.Array:
     """Overlap length of two unit intervals whose centres are ``u`` apart."""
     return jnp.maximum(0.0, 1.0 - jnp.abs(u))
@@ -59,12 +69,7 @@ class AntMazeEnv(Env):
         episode_length: int | None = None,
         physics: ant.Physics | None = None,
     ):
-        if reward not in REWARDS:
-            raise ValueError(f"reward {reward!r}: allowed {REWARDS}")
-        if not xy_noise >= 0:
-            raise ValueError(f"xy_noise must be >= 0, got {xy_noise}")
-        if episode_length is not None and int(episode_length) < 1:
-            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        check_task_options(reward, xy_noise, episode_length)
         self.task = task
         self._episode_length = int(episode_length or task.episode_length)
         self.reward_type = reward

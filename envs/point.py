@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-REWARDS = ("dense", "sparse")
+from envs.maze_env import check_task_options
 
 
 class PointEnv(Env):
@@ -36,12 +36,7 @@ class PointEnv(Env):
         max_step: float = 0.4,
         success_radius: float = 0.3,
     ):
-        if reward not in REWARDS:
-            raise ValueError(f"reward {reward!r}: allowed {REWARDS}")
-        if not xy_noise >= 0:
-            raise ValueError(f"xy_noise must be >= 0, got {xy_noise}")
-        if episode_length is not None and int(episode_length) < 1:
-            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        check_task_options(reward, xy_noise, episode_length)
         self.reward_type = reward
         self.xy_noise = float(xy_noise)
         self.random_start = bool(random_start)

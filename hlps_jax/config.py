@@ -126,6 +126,8 @@ class TrainConfig:
                 f"batch_size {self.batch_size} is larger than buffer_size {self.buffer_size}; "
                 "allowed: batch_size <= buffer_size"
             )
+        if self.task == "point" and self.env.image:
+            raise ValueError("env.image: the point task has no top-down view; allowed: false")
         if self.env.reward not in ("dense", "sparse"):
             raise ValueError(f"env.reward {self.env.reward!r}; allowed: dense, sparse")
         if not self.env.xy_noise >= 0:

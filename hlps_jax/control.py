@@ -10,9 +10,10 @@ def branch(pred: jax.Array, true_fn, false_fn, *operands):
     """``lax.cond(pred, true_fn, false_fn, *operands)`` on the CPU, where skipping the unused
     branch saves its work; on accelerators both branches run and the result is selected.
 
-    XLA:GPU decides a conditional on the host, so every ``cond`` in the training step reads
-    its predicate back from the device and stalls the stream, while a select keeps the step
-    one uninterrupted sequence of kernels. The outputs are identical either way (the unused
+    The reason is a hypothesis, not yet measured (BENCHMARKS.md): XLA:GPU decides a
+    conditional on the host, so a ``cond`` in the training step can read its predicate back
+    from the device and stall the stream, while a select keeps the step one uninterrupted
+    sequence of kernels. The outputs are identical either way (the unused
     branch's values, NaN included, are discarded by the select). ``pred`` is a scalar.
     """
     if jax.default_backend() == "cpu":

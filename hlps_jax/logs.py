@@ -66,12 +66,3 @@ class RunLog:
 
     def close(self) -> None:
         self.tb.close()
-
-
-def read_csv(path: str | os.PathLike) -> list[dict]:
-    """Rows of a ``metrics.csv`` with numbers parsed."""
-    with open(path, newline="") as f:
-        return [
-            {k: float(v) if v not in ("", None) else math.nan for k, v in r.items()}
-            for r in csv.DictReader(f)
-        ]

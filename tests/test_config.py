@@ -162,6 +162,7 @@ def test_changed_fields_lists_dotted_names_in_field_order():
         ("--num-envs 1 --buffer-size 300 --batch-size 512", "allowed: batch_size <= buffer_size"),
         ("--num-envs 16 --buffer-size 20 --batch-size 8", "allowed: buffer_size >= 2 * num_envs"),
         ("--env.xy-noise=-0.5", ">= 0"),
+        ("--task point --env.image true", "allowed: false"),
         ("--env.random-start maybe", "expected true or false"),
         ("--sac.hidden 64,x", "expected comma-separated integers"),
         ("--utd 0", "> 0"),
