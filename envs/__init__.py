@@ -1,6 +1,7 @@
 """MJX Ant task suite: ``antmaze``, ``antmaze_large``, ``antpush``, ``antfall``,
-``antfourrooms`` (and ``ant``, the plain ant with no maze, a throughput ceiling), plus
-``point``, a point mass with no physics engine for fast learning checks.
+``antfourrooms`` (and ``ant``, the plain ant with no maze, a throughput ceiling), plus two
+point masses with no physics engine for fast learning checks: ``point`` (an open square) and
+``pointmaze`` (the U-maze of ``antmaze``: same layout, goals, success radius and rewards).
 
 >>> import envs
 >>> env = envs.make("antmaze", reward="dense", xy_noise=0.1)
@@ -15,10 +16,20 @@ import inspect
 from envs.ant import Physics
 from envs.maze_env import AntMazeEnv
 from envs.point import PointEnv
+from envs.pointmaze import PointMazeEnv
 from envs.tasks import TASKS
 from envs.wrappers import VmapAutoReset
 
-__all__ = ["AntMazeEnv", "Physics", "PointEnv", "VmapAutoReset", "make", "names", "render"]
+__all__ = [
+    "AntMazeEnv",
+    "Physics",
+    "PointEnv",
+    "PointMazeEnv",
+    "VmapAutoReset",
+    "make",
+    "names",
+    "render",
+]
 
 _PHYSICS_FIELDS = tuple(f.name for f in dataclasses.fields(Physics))
 _ENV_OPTIONS = tuple(
@@ -27,30 +38,35 @@ _ENV_OPTIONS = tuple(
     if p not in ("self", "task", "physics")
 )
 _POINT_OPTIONS = ("reward", "xy_noise", "random_start", "episode_length")
+_POINT_TASKS = {
+    "point": (PointEnv, _POINT_OPTIONS),
+    "pointmaze": (PointMazeEnv, (*_POINT_OPTIONS, "max_step")),
+}
 
 
 def names() -> list[str]:
     """The task names :func:`make` accepts."""
-    return [*TASKS, "point"]
+    return [*TASKS, *_POINT_TASKS]
 
 
-def make(name: str, **options) -> AntMazeEnv | PointEnv:
+def make(name: str, **options) -> AntMazeEnv | PointEnv | PointMazeEnv:
     """Build a task by name.
 
     Options: ``reward`` ("dense" | "sparse"), ``xy_noise`` (σ ≥ 0), ``random_start``,
     ``image``, and the physics settings of :class:`envs.ant.Physics` (``integrator``,
     ``timestep``, ``frame_skip``, ``solver_iterations``, ``ls_iterations``, ``wall_contacts``,
-    ``max_geom_pairs``), or ``physics=Physics(...)``.
+    ``max_geom_pairs``), or ``physics=Physics(...)``. ``point`` and ``pointmaze`` take
+    ``reward``, ``xy_noise``, ``random_start`` and ``episode_length``; ``pointmaze`` also
+    ``max_step``.
     """
     if name not in names():
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(names())}")
-    if name == "point":
-        unknown = sorted(set(options) - set(_POINT_OPTIONS))
+    if name in _POINT_TASKS:
+        cls, valid = _POINT_TASKS[name]
+        unknown = sorted(set(options) - set(valid))
         if unknown:
-            raise ValueError(
-                f"unknown option(s) {unknown} for 'point'; valid: {', '.join(_POINT_OPTIONS)}"
-            )
-        return PointEnv(**options)
+            raise ValueError(f"unknown option(s) {unknown} for {name!r}; valid: {', '.join(valid)}")
+        return cls(**options)
     allowed = set(_ENV_OPTIONS) | set(_PHYSICS_FIELDS) | {"physics"}
     unknown = sorted(set(options) - allowed)
     if unknown:

@@ -55,7 +55,7 @@ def measure(env, n: int, steps: int, repeats: int) -> dict:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    mazes = [t for t in envs.names() if t not in ("ant", "point")]
+    mazes = [t for t in envs.names() if t not in ("ant", "point", "pointmaze")]
     parser.add_argument("--tasks", default=",".join(mazes))
     parser.add_argument(
         "--envs", default=None, help="comma list of N (default CPU 1,64,256; GPU 1,64,1024,4096)"

@@ -75,7 +75,7 @@ def check(name: str, n: int, steps: int, chunk: int) -> dict:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    mazes = [t for t in envs.names() if t not in ("ant", "point")]
+    mazes = [t for t in envs.names() if t not in ("ant", "point", "pointmaze")]
     parser.add_argument("--tasks", default=",".join(mazes))
     parser.add_argument("--envs", type=int, default=64)
     parser.add_argument("--steps", type=int, default=2000)

@@ -20,6 +20,7 @@ def test_names_and_make():
         "antfourrooms",
         "ant",
         "point",
+        "pointmaze",
     ]
     env = envs.make("antpush", reward="sparse", xy_noise=0.0, solver_iterations=2)
     assert isinstance(env, Env) and env.backend == "mjx"
