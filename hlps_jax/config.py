@@ -19,10 +19,14 @@ import sys
 import types
 import typing
 
+from hlps_jax.agents.hlps import HLPSConfig
 from hlps_jax.sac import SACConfig
 from hlps_jax.td3 import TD3Config
 
-AGENTS = ("sac", "td3")
+AGENTS = ("hlps", "sac", "td3")
+
+
+NO_IMAGE_TASKS = ("point", "pointmaze")  # point masses: no top-down view
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +41,7 @@ class EnvConfig:
 
     def options(self, task: str) -> dict:
         opts = {"reward": self.reward, "xy_noise": self.xy_noise, "random_start": self.random_start}
-        if task != "point":
+        if task not in NO_IMAGE_TASKS:
             opts["image"] = self.image
         if self.episode_length:
             opts["episode_length"] = self.episode_length
@@ -55,7 +59,9 @@ class TrainConfig:
     ``eval_every``: env steps between evaluations (the paper: 25 000); a run also evaluates at
     its end. ``checkpoint_every``: evaluation intervals between checkpoints (and at the end).
     ``run``: the run's name under ``runs_dir`` (default ``<task>_<agent>``); restarting with the
-    same name resumes it.
+    same name resumes it. ``init_from``: an HLPS run (a name under ``runs_dir``, or a path)
+    whose latest checkpoint initialises this run's encoder, GP layer and low-level learner
+    (the paper's transfer, e.g. Ant Fall → Ant Push); everything else starts fresh.
     """
 
     task: str = "antmaze"
@@ -73,9 +79,11 @@ class TrainConfig:
     checkpoint_every: int = 1
     run: str = ""
     runs_dir: str = "runs"
+    init_from: str = ""
     env: EnvConfig = EnvConfig()
     sac: SACConfig = SACConfig()
     td3: TD3Config = TD3Config()
+    hlps: HLPSConfig = HLPSConfig()
 
     # --- derived schedule -------------------------------------------------------------
     @property
@@ -126,8 +134,10 @@ class TrainConfig:
                 f"batch_size {self.batch_size} is larger than buffer_size {self.buffer_size}; "
                 "allowed: batch_size <= buffer_size"
             )
-        if self.task == "point" and self.env.image:
-            raise ValueError("env.image: the point task has no top-down view; allowed: false")
+        if self.task in NO_IMAGE_TASKS and self.env.image:
+            raise ValueError(
+                f"env.image: the {self.task} task has no top-down view; allowed: false"
+            )
         if self.env.reward not in ("dense", "sparse"):
             raise ValueError(f"env.reward {self.env.reward!r}; allowed: dense, sparse")
         if not self.env.xy_noise >= 0:
@@ -137,10 +147,33 @@ class TrainConfig:
         if "/" in self.run_name or self.run_name in (".", ".."):
             raise ValueError(f"run {self.run_name!r}: allowed a plain directory name")
         self.learner_config.validate()
+        if self.agent == "hlps":
+            self._validate_hlps()
+        elif self.init_from:
+            raise ValueError(f"init_from is for the hlps agent, not {self.agent!r}")
+
+    def _validate_hlps(self) -> None:
+        h, n = self.hlps, self.num_envs
+        span = h.triplet_window + 1
+        if self.capacity_per_env < span:
+            raise ValueError(
+                f"buffer_size {self.buffer_size} keeps {self.capacity_per_env} steps per env; "
+                f"HLPS samples windows of {span} steps (hlps.k + hlps.window); allowed: "
+                f"buffer_size >= {span * n}"
+            )
+        if self.learning_starts < span * n:
+            raise ValueError(
+                f"learning_starts {self.learning_starts} is shorter than one HLPS triplet "
+                f"window ({span} steps x {n} envs); allowed: learning_starts >= {span * n}"
+            )
+        if h.high_buffer_size < n:
+            raise ValueError(
+                f"hlps.high_buffer_size {h.high_buffer_size} < num_envs {n}; allowed: >= {n}"
+            )
 
     @property
     def learner_config(self):
-        return {"sac": self.sac, "td3": self.td3}[self.agent]
+        return {"sac": self.sac, "td3": self.td3, "hlps": self.hlps}[self.agent]
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -187,8 +220,41 @@ PRESETS: dict[str, dict] = {
         "sac": {"hidden": (64, 64)},
         "td3": {"hidden": (64, 64)},
     },
+    # The point mass in the U-maze (100-step episodes, 24 steps on the shortest eval path):
+    # the cheap learning check of HLPS (`make check-learning`). Segments of k = 10 steps,
+    # a GP step every 20, smaller networks, and a kernel lengthscale for 2-d positions.
+    "pointmaze": {
+        "num_envs": 8,
+        "learning_starts": 2_000,
+        "eval_every": 10_000,
+        "steps": 100_000,
+        "sac": {"hidden": (128, 128)},
+        "td3": {"hidden": (128, 128)},
+        "hlps": {
+            "k": 10,
+            "gp_every": 20,
+            "high_random_steps": 10_000,
+            "high_action_range": 5.0,
+            "gp_lengthscale": 2.0,
+            "low": {"hidden": (128, 128)},
+            "high": {"hidden": (128, 128)},
+        },
+    },
     # FourRooms: 1000-step episodes come from the task itself (envs.tasks).
 }
+
+
+# Per-agent presets, applied after the defaults and before the task preset.
+AGENT_PRESETS: dict[str, dict] = {
+    # The official code's low-level (and SAC) batch is 128; the paper is silent.
+    "hlps": {"batch_size": 128},
+}
+
+
+def preset(task: str, agent: str) -> TrainConfig:
+    """Defaults → agent preset → task preset (→ the ``hlps`` part of the task preset)."""
+    config = with_overrides(TrainConfig(task=task, agent=agent), AGENT_PRESETS.get(agent, {}))
+    return with_overrides(config, PRESETS.get(task, {}))
 
 
 def with_overrides(config, overrides: dict):
@@ -300,7 +366,8 @@ def parse_args(argv, task_names) -> tuple[TrainConfig, argparse.Namespace]:
             node = node.setdefault(p, {})
         node[leaf] = value
     task = nested.get("task", TrainConfig.task)
-    config = with_overrides(TrainConfig(), PRESETS.get(task, {}))
+    agent = nested.get("agent", TrainConfig.agent)
+    config = preset(task, agent)
     try:
         config = with_overrides(config, nested)
         config.validate(task_names)

@@ -20,3 +20,20 @@ def branch(pred: jax.Array, true_fn, false_fn, *operands):
         return jax.lax.cond(pred, true_fn, false_fn, *operands)
     yes, no = true_fn(*operands), false_fn(*operands)
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), yes, no)
+
+
+def repeat(count: jax.Array, max_count: int, body, carry):
+    """Apply ``carry = body(i, carry)`` for ``i < count`` (a traced scalar ``≤ max_count``).
+
+    On the CPU a ``fori_loop`` with the traced bound skips the work; on accelerators a
+    fixed ``max_count``-step ``scan`` keeps every step and selects, like :func:`branch`.
+    """
+    if jax.default_backend() == "cpu":
+        return jax.lax.fori_loop(0, count, body, carry)
+
+    def step(c, i):
+        new = body(i, c)
+        return jax.tree.map(lambda a, b: jnp.where(i < count, a, b), new, c), None
+
+    carry, _ = jax.lax.scan(step, carry, jnp.arange(max_count))
+    return carry

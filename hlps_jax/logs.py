@@ -7,7 +7,7 @@ import math
 import os
 from pathlib import Path
 
-COLUMNS = (
+BASE_COLUMNS = (
     "env_steps",
     "seed",
     "success_eval_goal",
@@ -16,14 +16,10 @@ COLUMNS = (
     "return_random_goal",
     "train_return",
     "train_success",
-    "critic_loss",
-    "actor_loss",
-    "alpha",
-    "q",
-    "updates",
-    "env_steps_per_s",
-    "wall_s",
 )
+TAIL_COLUMNS = ("updates", "env_steps_per_s", "wall_s")
+# The flat agent's columns (an agent's own metrics sit between the two groups).
+COLUMNS = (*BASE_COLUMNS, "critic_loss", "actor_loss", "alpha", "q", *TAIL_COLUMNS)
 
 
 class RunLog:
@@ -33,18 +29,24 @@ class RunLog:
     checkpoint (by an interrupted process) are dropped first, so the CSV never repeats a step.
     """
 
-    def __init__(self, run_dir: str | os.PathLike, resume_env_steps: int | None = None):
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        resume_env_steps: int | None = None,
+        columns: tuple[str, ...] = COLUMNS,
+    ):
+        self.columns = columns
         self.run_dir = Path(run_dir)
         self.csv_path = self.run_dir / "metrics.csv"
         if resume_env_steps is None or not self.csv_path.exists():
             with open(self.csv_path, "w", newline="") as f:
-                csv.writer(f).writerow(COLUMNS)
+                csv.writer(f).writerow(columns)
         else:
             with open(self.csv_path, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if int(r["env_steps"]) <= resume_env_steps]
             tmp = self.csv_path.with_suffix(".csv.tmp")
             with open(tmp, "w", newline="") as f:
-                w = csv.DictWriter(f, COLUMNS)
+                w = csv.DictWriter(f, columns, extrasaction="ignore")
                 w.writeheader()
                 w.writerows(rows)
             os.replace(tmp, self.csv_path)
@@ -54,11 +56,11 @@ class RunLog:
 
     def write(self, rows: list[dict]) -> None:
         with open(self.csv_path, "a", newline="") as f:
-            w = csv.DictWriter(f, COLUMNS, extrasaction="ignore")
+            w = csv.DictWriter(f, self.columns, extrasaction="ignore")
             for row in rows:
-                w.writerow({k: row.get(k, "") for k in COLUMNS})
+                w.writerow({k: row.get(k, "") for k in self.columns})
         for row in rows:
-            for k in COLUMNS[2:]:
+            for k in self.columns[2:]:
                 v = row.get(k)
                 if isinstance(v, float | int) and math.isfinite(v):
                     self.tb.add_scalar(f"seed{row['seed']}/{k}", v, row["env_steps"])

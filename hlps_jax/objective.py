@@ -26,7 +26,7 @@ def _check_same_shape(**arrays) -> list[jax.Array]:
     return list(arrays.values())
 
 
-def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6) -> jax.Array:
+def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6, weights=None) -> jax.Array:
     """The HLPS objective (Eq. objective), a batch mean of
 
     ``(Δf¹ + ε) / (Δfᵏ + ε) · softplus(Δz¹ − Δzᵏ)``
@@ -44,6 +44,8 @@ def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6) -> jax.Array:
       f_t, f_t1, f_tk: encoder outputs ``[..., d]`` at s_t, s_{t+1}, s_{t+k}.
       z_t, z_t1, z_tk: latent subgoals ``[..., d]`` at the same states.
       eps: ε ≥ 0 added to both norms of the ratio.
+      weights: optional ``[...]`` non-negative sample weights (e.g. 0 for a triplet whose
+        s_{t+k} lies in another episode); the loss is then ``Σ w·ℓ / max(Σ w, 1)``.
 
     Returns:
       Scalar loss.
@@ -53,7 +55,11 @@ def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6) -> jax.Array:
     )
     ratio = (safe_norm(f_t - f_t1) + eps) / (safe_norm(f_t - f_tk) + eps)
     margin = safe_norm(z_t - z_t1) - safe_norm(z_t - z_tk)
-    return jnp.mean(ratio * jax.nn.softplus(margin))
+    per_sample = ratio * jax.nn.softplus(margin)
+    if weights is None:
+        return jnp.mean(per_sample)
+    weights = jnp.broadcast_to(jnp.asarray(weights, per_sample.dtype), per_sample.shape)
+    return jnp.sum(weights * per_sample) / jnp.maximum(jnp.sum(weights), 1.0)
 
 
 def lesson_loss(phi_t, phi_t1, phi_tk, margin: float = 1.0) -> jax.Array:

@@ -70,6 +70,28 @@ def insert(state: ReplayState, item) -> ReplayState:
     )
 
 
+def insert_if(state: ReplayState, item, pred: jax.Array) -> ReplayState:
+    """:func:`insert` where the scalar ``pred`` holds, else ``state`` unchanged, without a
+    conditional: the column at ``head`` is rewritten with either the item or its own old
+    contents, and ``head``/``size`` advance by ``pred``. (A ``select`` between two whole
+    buffers would copy the buffer every step.) The high level writes its segment
+    transitions this way."""
+    pred = jnp.asarray(pred, bool)
+    old = jax.tree.map(
+        lambda buf: jax.lax.dynamic_index_in_dim(buf, state.head, 1, False), state.data
+    )
+    item = jax.tree.map(lambda x, o: jnp.where(pred, x.astype(o.dtype), o), item, old)
+    data = jax.tree.map(
+        lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, state.head, 1), state.data, item
+    )
+    step = pred.astype(jnp.int32)
+    return state.replace(
+        data=data,
+        head=(state.head + step) % state.capacity,
+        size=jnp.minimum(state.size + step, state.capacity),
+    )
+
+
 def sample_indices(
     state: ReplayState, key: jax.Array, batch_size: int, window: int = 1
 ) -> tuple[jax.Array, jax.Array]:

@@ -42,14 +42,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from hlps_jax import replay
-from hlps_jax.agents import FlatAgent
+from hlps_jax.agents import FlatAgent, HLPSAgent
 from hlps_jax.checkpoint import Checkpointer
 from hlps_jax.config import TrainConfig, changed_fields, parse_args
 from hlps_jax.control import branch
 
 EVAL_SALT = 0x0E7A1
-LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss")
 STEP_COUNTERS = ("update_steps", "updates", "episodes", "return_sum", "success_sum")
 
 
@@ -61,8 +59,9 @@ class SeedState(struct.PyTreeNode):
     """Everything one seed carries: leaves have a leading seed axis inside ``TrainState``."""
 
     agent: Any
-    buffer: replay.ReplayState
+    buffer: Any  # the agent's replay buffer(s)
     env_state: Any  # brax State [N]
+    carry: Any  # the agent's per-env carry between steps (HLPS: Kalman belief, subgoal, ...)
     rng: jax.Array
     episode_return: jax.Array  # [N] return so far of each env's running episode
     episode_success: jax.Array  # [N] 1 once the running episode has reached its goal
@@ -73,7 +72,11 @@ class TrainState(struct.PyTreeNode):
     seeds: SeedState  # leaves [S, ...]
 
 
-def make_agent(config: TrainConfig) -> FlatAgent:
+def make_agent(config: TrainConfig, env) -> FlatAgent | HLPSAgent:
+    if config.agent == "hlps":
+        return HLPSAgent.for_env(
+            config.hlps, env, batch_size=config.batch_size, random_steps=config.learning_starts
+        )
     return FlatAgent(
         learner=config.agent,
         config=config.learner_config,
@@ -94,7 +97,9 @@ class Programs:
     - ``init(rng) → TrainState``
     - ``interval(TrainState, n) → (TrainState, metrics)``: ``n`` training steps; metrics are
       per-seed sums (``[S]`` leaves); the state argument is donated.
-    - ``evaluate(agents, key) → metrics``: deterministic episodes per seed, ``[S]`` leaves.
+    - ``evaluate(agents, key) → (metrics, traces)``: deterministic episodes per seed,
+      ``[S]`` metric leaves; ``traces`` holds the agent's per-step values ``[S, T, 2E, ...]``
+      (the first E episodes on the eval goal, the next E on random goals).
     """
 
     def __init__(self, config: TrainConfig, env=None, agent=None):
@@ -103,7 +108,7 @@ class Programs:
         config.validate()
         self.config = config
         self.env = env if env is not None else make_env(config)
-        self.agent = agent if agent is not None else make_agent(config)
+        self.agent = agent if agent is not None else make_agent(config, self.env)
         self.wrapped = envs.VmapAutoReset(self.env)
         self.init = jax.jit(self._init)
         self.interval = jax.jit(self._interval, donate_argnums=0)
@@ -142,12 +147,15 @@ class Programs:
         k_agent, k_env, k_run = jax.random.split(key, 3)
         agent_state = self.agent.create(k_agent, self.env)
         env_state = self.wrapped.reset(jax.random.split(k_env, n))
-        example = self.agent.transition(env_state.obs, self._zero_action(), env_state)
-        example = jax.tree.map(lambda x: x[0], example)
+        carry = self.agent.init_carry(agent_state, env_state)
+        _, example, _ = self.agent.observe(
+            agent_state, carry, env_state, self._zero_action(), env_state
+        )
         return SeedState(
             agent=agent_state,
-            buffer=replay.init(example, n, cfg.capacity_per_env),
+            buffer=self.agent.init_buffer(example, cfg.capacity_per_env),
             env_state=env_state,
+            carry=carry,
             rng=k_run,
             episode_return=jnp.zeros(n),
             episode_success=jnp.zeros(n),
@@ -163,26 +171,39 @@ class Programs:
     # --- one training step of one seed --------------------------------------------------
     def _update_metrics_shape(self, seed: SeedState):
         _, metrics = jax.eval_shape(
-            functools.partial(self.agent.update, num_updates=1),
+            functools.partial(self.agent.update, num_updates=1, env_steps=jnp.int32(0)),
             seed.agent,
             seed.buffer,
             jax.random.PRNGKey(0),
         )
         return metrics
 
+    def _rollout_info_shape(self, seed: SeedState):
+        _, _, info = jax.eval_shape(
+            self.agent.observe,
+            seed.agent,
+            seed.carry,
+            seed.env_state,
+            self._zero_action(),
+            seed.env_state,
+        )
+        return info
+
     def _seed_step(self, step: jax.Array, s: SeedState):
         cfg, agent, n = self.config, self.agent, self.config.num_envs
         rng, k_act, k_update = jax.random.split(s.rng, 3)
         env_steps = step * n
-        obs = s.env_state.obs
-        action = agent.act(s.agent, obs, k_act, env_steps)
+        action, carry = agent.act(s.agent, s.carry, s.env_state, k_act, env_steps)
         next_state = self.wrapped.step(s.env_state, action)
-        buffer = replay.insert(s.buffer, agent.transition(obs, action, next_state))
+        carry, item, info = agent.observe(s.agent, carry, s.env_state, action, next_state)
+        buffer = agent.store(s.buffer, item)
 
         zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), self._update_metrics_shape(s))
 
         def learn(agent_state):
-            agent_state, m = agent.update(agent_state, buffer, k_update, cfg.updates_per_step)
+            agent_state, m = agent.update(
+                agent_state, buffer, k_update, cfg.updates_per_step, env_steps
+            )
             return agent_state, m, jnp.float32(cfg.updates_per_step)
 
         def wait(agent_state):
@@ -202,11 +223,13 @@ class Programs:
             "episodes": jnp.sum(done),
             "return_sum": jnp.sum(ret * done),
             "success_sum": jnp.sum(reached * done),
+            **{k: jnp.sum(v) for k, v in info.items()},
         }
         new = s.replace(
             agent=agent_state,
             buffer=buffer,
             env_state=next_state,
+            carry=carry,
             rng=rng,
             episode_return=ret * (1.0 - done),
             episode_success=reached * (1.0 - done),
@@ -218,7 +241,11 @@ class Programs:
         # Per-seed sums of the update metrics and episode counters (shapes known without
         # tracing the env step a second time).
         one_seed = jax.tree.map(lambda x: x[0], state.seeds)
-        keys = [*self._update_metrics_shape(one_seed), *STEP_COUNTERS]
+        keys = [
+            *self._update_metrics_shape(one_seed),
+            *STEP_COUNTERS,
+            *self._rollout_info_shape(one_seed),
+        ]
         acc0 = {k: jnp.zeros(self.config.seeds, jnp.float32) for k in keys}
 
         def body(carry):
@@ -251,21 +278,29 @@ class Programs:
             state = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), fixed, rand)
 
             def body(carry, k):
-                state, ret, reached = carry
-                action = agent.act(agent_state, state.obs, k, jnp.int32(0), deterministic=True)
-                state = jax.vmap(env.step)(state, action)
-                reached = jnp.maximum(reached, state.metrics["success"])
-                return (state, ret + state.reward, reached), None
+                state, agent_carry, ret, reached = carry
+                action, agent_carry = agent.act(
+                    agent_state, agent_carry, state, k, jnp.int32(0), deterministic=True
+                )
+                next_state = jax.vmap(env.step)(state, action)
+                agent_carry, _, _ = agent.observe(
+                    agent_state, agent_carry, state, action, next_state
+                )
+                reached = jnp.maximum(reached, next_state.metrics["success"])
+                trace = agent.trace(agent_carry, next_state)
+                return (next_state, agent_carry, ret + next_state.reward, reached), trace
 
-            init = (state, jnp.zeros(2 * episodes), jnp.zeros(2 * episodes))
+            agent_carry = agent.init_carry(agent_state, state)
+            init = (state, agent_carry, jnp.zeros(2 * episodes), jnp.zeros(2 * episodes))
             keys = jax.random.split(k_act, env.episode_length)
-            (_, ret, reached), _ = jax.lax.scan(body, init, keys)
-            return {
+            (_, _, ret, reached), trace = jax.lax.scan(body, init, keys)
+            summary = {
                 "success_eval_goal": jnp.mean(reached[:episodes]),
                 "success_random_goal": jnp.mean(reached[episodes:]),
                 "return_eval_goal": jnp.mean(ret[:episodes]),
                 "return_random_goal": jnp.mean(ret[episodes:]),
             }
+            return summary, trace
 
         keys = jax.random.split(key, jax.tree.leaves(agents)[0].shape[0])
         return jax.vmap(one_seed)(agents, keys)
@@ -276,8 +311,8 @@ class Programs:
         return jax.random.fold_in(base, env_steps)
 
 
-def _finite_or_raise(sums: dict, env_steps: int, last_good: int | None) -> None:
-    for key in LOSS_KEYS + ("q",):
+def _finite_or_raise(sums: dict, keys, env_steps: int, last_good: int | None) -> None:
+    for key in keys:
         if key in sums and not np.all(np.isfinite(sums[key])):
             bad = [int(i) for i in np.flatnonzero(~np.isfinite(sums[key]))]
             where = (
@@ -291,15 +326,21 @@ def _finite_or_raise(sums: dict, env_steps: int, last_good: int | None) -> None:
             )
 
 
-def _rows(config, env_steps, sums, evals, sps, wall):
+def _rows(config, agent, env_steps, sums, evals, sps, wall):
     rows = []
     for s in range(config.seeds):
-        n_upd = float(sums["update_steps"][s])
         eps = float(sums["episodes"][s])
 
-        def mean_update(k, s=s, n_upd=n_upd):
-            return float(sums[k][s]) / n_upd if (k in sums and n_upd > 0) else math.nan
+        def mean(key, count="update_steps", s=s):
+            n = float(sums[count][s]) if count in sums else 0.0
+            return float(sums[key][s]) / n if (key in sums and n > 0) else math.nan
 
+        agent_columns = {}
+        for k in agent.LOG_COLUMNS:
+            if k in agent.ROLLOUT_MEANS:
+                agent_columns[k] = mean(*agent.ROLLOUT_MEANS[k])
+            else:
+                agent_columns[k] = mean(k, agent.METRIC_COUNTS.get(k, "update_steps"))
         rows.append(
             {
                 "env_steps": env_steps,
@@ -307,10 +348,7 @@ def _rows(config, env_steps, sums, evals, sps, wall):
                 **{k: float(v[s]) for k, v in evals.items()},
                 "train_return": float(sums["return_sum"][s]) / eps if eps else math.nan,
                 "train_success": float(sums["success_sum"][s]) / eps if eps else math.nan,
-                "critic_loss": mean_update("critic_loss"),
-                "actor_loss": mean_update("actor_loss"),
-                "alpha": mean_update("alpha"),
-                "q": mean_update("q"),
+                **agent_columns,
                 "updates": float(sums["updates"][s]),
                 "env_steps_per_s": sps,
                 "wall_s": wall,
@@ -357,12 +395,25 @@ def make_train(config: TrainConfig, env=None, agent=None):
             os.replace(run_dir / "config.json.tmp", run_dir / "config.json")
             from hlps_jax.logs import RunLog
 
-            run_log = RunLog(run_dir, None if last_ckpt is None else last_ckpt * n_envs)
+            run_log = RunLog(
+                run_dir,
+                None if last_ckpt is None else last_ckpt * n_envs,
+                columns=log_columns(programs.agent),
+            )
         if state is None:
             state = programs.init(rng)
+            if cfg.init_from:
+                state = transfer(programs, state, cfg)
+                log(f"encoder, GP layer and low level initialised from {cfg.init_from}")
         step = int(state.step)
         interval, evaluate = programs.compiled(state)
         log(f"compiled in {time.perf_counter() - t_compile:.1f} s")
+        one_seed = jax.tree.map(lambda x: x[0], state.seeds)
+        # Losses first, so a divergence is reported by the term where it shows first.
+        metric_keys = sorted(
+            programs._update_metrics_shape(one_seed), key=lambda k: "loss" not in k
+        )
+        metric_keys.sort(key=lambda k: "critic_loss" not in k)
 
         rows_all = []
         bar = _progress(progress, total * n_envs, step * n_envs)
@@ -377,10 +428,21 @@ def make_train(config: TrainConfig, env=None, agent=None):
                 dt = time.perf_counter() - t0
                 step += n
                 env_steps = step * n_envs
-                _finite_or_raise(sums, env_steps, None if last_ckpt is None else last_ckpt * n_envs)
-                evals = jax.device_get(evaluate(state.seeds.agent, programs.eval_key(env_steps)))
+                _finite_or_raise(
+                    sums,
+                    metric_keys,
+                    env_steps,
+                    None if last_ckpt is None else last_ckpt * n_envs,
+                )
+                evals, traces = jax.device_get(
+                    evaluate(state.seeds.agent, programs.eval_key(env_steps))
+                )
+                if run_dir is not None and traces:
+                    _save_latents(run_dir / "latents", env_steps, cfg, traces)
                 sps = n * n_envs * cfg.seeds / dt
-                rows = _rows(cfg, env_steps, sums, evals, sps, time.perf_counter() - t_start)
+                rows = _rows(
+                    cfg, programs.agent, env_steps, sums, evals, sps, time.perf_counter() - t_start
+                )
                 rows_all += rows
                 intervals_done += 1
                 if run_log is not None:
@@ -407,6 +469,86 @@ def make_train(config: TrainConfig, env=None, agent=None):
 
     train.programs = programs
     return train
+
+
+def _run_dir(config: TrainConfig, name: str) -> Path:
+    path = Path(name)
+    return path if (path.is_absolute() or "/" in name) else Path(config.runs_dir) / name
+
+
+def check_init_from(config: TrainConfig):
+    """``(source config, Checkpointer, latest step)`` of ``config.init_from``, or a
+    ``ValueError`` saying what is missing."""
+    source = _run_dir(config, config.init_from)
+    if not (source / "config.json").exists():
+        raise ValueError(
+            f"init_from {config.init_from!r}: no run at {source} (config.json missing)"
+        )
+    with open(source / "config.json") as f:
+        src_cfg = TrainConfig.from_dict(json.load(f))
+    if src_cfg.agent != "hlps":
+        raise ValueError(f"init_from {config.init_from!r} is a {src_cfg.agent} run; allowed: hlps")
+    ckpt = Checkpointer(source / "checkpoints")
+    step = ckpt.latest_step()
+    if step is None:
+        raise ValueError(f"init_from {config.init_from!r}: no checkpoint in {source}")
+    return src_cfg, ckpt, step
+
+
+def transfer(programs: Programs, state: TrainState, config: TrainConfig) -> TrainState:
+    """Initialise the encoder, the GP layer and the low-level SAC learner (actor, critics, α,
+    optimiser states) of every seed from the latest checkpoint of the HLPS run
+    ``config.init_from`` (seed ``i`` from its seed ``i mod S``); the high level, the buffers
+    and the envs stay fresh. The Kalman carries restart with the transferred φ.
+
+    Raises ``ValueError`` when the source is missing, is not an HLPS run, or its networks do
+    not fit (another robot, latent size or hidden sizes).
+    """
+    src_cfg, ckpt, step = check_init_from(config)
+    src = Programs(src_cfg)
+    restored, _ = ckpt.restore(jax.eval_shape(src.init, jax.random.PRNGKey(0)), step)
+    old = restored.seeds.agent
+    pick = np.arange(config.seeds) % src_cfg.seeds
+    moved = {
+        "encoder_params": old.encoder_params,
+        "encoder_opt": old.encoder_opt,
+        "gp": old.gp,
+        "gp_opt": old.gp_opt,
+        "low": old.low,
+    }
+    agent = state.seeds.agent
+    for name, tree in moved.items():
+        want = jax.tree.map(lambda x: x.shape, getattr(agent, name))
+        tree = jax.tree.map(lambda x: jnp.asarray(x)[pick], tree)
+        got = jax.tree.map(lambda x: x.shape, tree)
+        if jax.tree.structure(want) != jax.tree.structure(got) or want != got:
+            raise ValueError(
+                f"init_from {config.init_from!r}: its {name} does not fit this run "
+                f"(source {src_cfg.task}, shapes differ); allowed: a run with the same robot, "
+                "latent size and network sizes"
+            )
+        agent = agent.replace(**{name: tree})
+    carry = jax.jit(jax.vmap(programs.agent.init_carry))(agent, state.seeds.env_state)
+    return state.replace(seeds=state.seeds.replace(agent=agent, carry=carry))
+
+
+def log_columns(agent) -> tuple[str, ...]:
+    """``metrics.csv`` columns for an agent: evaluation, training episodes, the agent's own
+    metrics, throughput."""
+    from hlps_jax.logs import BASE_COLUMNS, TAIL_COLUMNS
+
+    return (*BASE_COLUMNS, *agent.LOG_COLUMNS, *TAIL_COLUMNS)
+
+
+def _save_latents(directory: Path, env_steps: int, config: TrainConfig, traces: dict) -> None:
+    """One ``.npz`` per seed and evaluation: the agent's per-step traces ``[T, 2E, ...]``
+    (HLPS: ``z``, ``subgoal``, ``xy``; episodes ``[:E]`` on the eval goal, ``[E:]`` random)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    for s in range(config.seeds):
+        path = directory / f"step{env_steps:09d}_seed{config.seed + s}.npz"
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, **{k: np.asarray(v[s]) for k, v in traces.items()})
+        os.replace(tmp, path)
 
 
 class _Bar:
@@ -458,6 +600,8 @@ def main(argv=None) -> int:
     run_dir = Path(config.runs_dir) / config.run_name
     try:
         check_resumable(config, run_dir)
+        if config.init_from:
+            check_init_from(config)
         env = make_env(config)
     except ValueError as err:
         sys.stderr.write(f"python -m hlps_jax.train: error: {err}\n")

@@ -1,6 +1,6 @@
 """hlps_jax.train: one program per interval (trace count), learning on the point task, vmapped
 seeds, bit-identical resume, atomic checkpoints, NaN stop, the command line, and a short
-``make train`` on the Ant maze."""
+``make train`` (HLPS) on Ant Push."""
 
 import csv
 import json
@@ -86,7 +86,7 @@ def test_point_task_is_learned_within_the_budget(point_run):
     programs = point_run["train"].programs
     init = programs.init(jax.random.PRNGKey(0))
     _, evaluate = programs.compiled(init)
-    before = jax.device_get(evaluate(init.seeds.agent, programs.eval_key(0)))
+    before, _ = jax.device_get(evaluate(init.seeds.agent, programs.eval_key(0)))
     assert np.all(before["success_random_goal"] <= 0.3), before
     assert np.all(before["return_eval_goal"] < max(r["return_eval_goal"] for r in final) - 5)
 
@@ -173,7 +173,7 @@ def _cli(*args, cwd):
     "args, message",
     [
         (["--task", "antmase"], "unknown task 'antmase'; allowed: antmaze"),
-        (["--agent", "ppo"], "unknown agent 'ppo'; allowed: sac, td3"),
+        (["--agent", "ppo"], "unknown agent 'ppo'; allowed: hlps, sac, td3"),
         (["--steps", "0"], "steps must be >= 1, got 0"),
         (["--seeds", "-2"], "seeds must be >= 1, got -2"),
         (["--batch-size", "512", "--buffer-size", "256"], "batch_size 512 is larger than"),
@@ -205,23 +205,27 @@ def test_cli_refuses_to_resume_a_run_with_other_options(point_run, tmp_path):
     assert out.returncode == 2 and "with different seeds, batch_size;" in out.stderr, out.stderr
 
 
-def test_make_train_end_to_end_on_the_ant_maze(tmp_path):
-    """The README's `make train` with a tiny budget: MJX Ant maze, flat SAC, 2 seeds."""
+def test_make_train_end_to_end_runs_hlps_on_ant_push(tmp_path):
+    """The README's `make train TASK=antpush` (HLPS, the Makefile's default agent) with a tiny
+    budget and the NOISE/REWARD overrides: MJX Ant Push, 2 seeds."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     args = (
-        "--num-envs 2 --batch-size 32 --learning-starts 8 --eval-episodes 1 "
-        f"--env.episode-length 6 --sac.hidden 32,32 --runs-dir {tmp_path}"
+        "--num-envs 2 --batch-size 32 --learning-starts 10 --eval-episodes 1 "
+        "--env.episode-length 6 --hlps.k 3 --hlps.window 2 --hlps.encoder-batch 8 "
+        "--hlps.high-batch 4 --hlps.low.hidden 32,32 --hlps.high.hidden 32,32 "
+        f"--runs-dir {tmp_path}"
     )
     out = subprocess.run(
         [
             "make",
             "-s",
             "train",
-            "TASK=antmaze",
-            "AGENT=sac",
+            "TASK=antpush",
             "STEPS=15",
             "SEEDS=2",
             "RUN=e2e",
+            "NOISE=0.0",
+            "REWARD=sparse",
             f"ARGS={args}",
         ],
         cwd=ROOT,
@@ -231,14 +235,22 @@ def test_make_train_end_to_end_on_the_ant_maze(tmp_path):
         timeout=900,
     )
     assert out.returncode == 0, out.stdout + out.stderr
+    assert "agent hlps" in out.stdout
     assert "steps 15 rounded up to 16 (8 training steps x 2 envs)" in out.stdout
+    saved = json.load(open(tmp_path / "e2e" / "config.json"))
+    assert saved["agent"] == "hlps" and saved["env"]["xy_noise"] == 0.0
+    assert saved["env"]["reward"] == "sparse"
     with open(tmp_path / "e2e" / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     assert [(r["env_steps"], r["seed"]) for r in rows] == [("16", "0"), ("16", "1")]
     for r in rows:
-        assert np.isfinite(float(r["critic_loss"])) and float(r["updates"]) == 2 * 5
+        # updates from env step 8 (training steps 4..7), 2 per step; high level at 9, 12, 15
+        assert float(r["updates"]) == 2 * 4
+        for key in ("low_critic_loss", "high_critic_loss", "repr_loss", "gp_noise"):
+            assert np.isfinite(float(r[key])), (key, r)
         assert 0.0 <= float(r["success_eval_goal"]) <= 1.0
     assert checkpoint.Checkpointer(tmp_path / "e2e" / "checkpoints").all_steps() == [8]
+    assert len(list((tmp_path / "e2e" / "latents").glob("*.npz"))) == 2
 
 
 def test_flat_td3_learns_the_point_task_through_the_same_loop():

@@ -1,0 +1,368 @@
+"""hlps_jax.agents.hlps: segments and subgoals, the high-level transitions, the intrinsic reward
+against a float64 NumPy recomputation, the online Kalman latents, the update schedule, and a
+two-seed run of the trainer end to end with resume."""
+
+import csv
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from hlps_jax import kalman, replay, train
+from hlps_jax.agents.hlps import HLPSAgent, HLPSConfig, due
+from hlps_jax.config import preset, with_overrides
+from hlps_jax.sac import SACConfig
+
+N, STEPS, EPISODE, K, T = 4, 60, 25, 10, 3
+SMALL = SACConfig(hidden=(16, 16), reward_scale=0.1)
+
+
+def small_config(**kw):
+    return HLPSConfig(
+        k=K,
+        gp_every=6,
+        window=T,
+        encoder_hidden=(8,),
+        gp_lengthscale=1.0,
+        high_action_range=2.0,
+        high_random_steps=0,
+        high_buffer_size=400,
+        high=SACConfig(hidden=(16, 16), reward_scale=0.1, learn_alpha=False, init_alpha=0.2),
+        low=SMALL,
+        **kw,
+    )
+
+
+def matern(d, amp, ell):
+    r = np.sqrt(3.0) * d / ell
+    return amp * (1 + r) * np.exp(-r)
+
+
+def posterior_last(x, f, amp, ell, noise):
+    """float64 batch posterior mean at the last of the states ``x [n, S]``."""
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    c = matern(d, amp, ell)
+    return (c @ np.linalg.solve(c + noise * np.eye(len(x)), f))[-1]
+
+
+@pytest.fixture(scope="session")
+def rollout():
+    """A point env (25-step episodes, success radius 1) driven by an HLPS agent for 60 steps
+    of 4 envs through the real auto-reset, recording what the agent saw and did."""
+    env = envs.PointEnv(episode_length=EPISODE, success_radius=1.0)
+    agent = HLPSAgent.for_env(small_config(), env, batch_size=32, random_steps=0)
+    wrapped = envs.VmapAutoReset(env)
+
+    def run(key):
+        k_agent, k_env, k_run = jax.random.split(key, 3)
+        state = agent.create(k_agent)
+        env_state = wrapped.reset(jax.random.split(k_env, N))
+        carry = agent.init_carry(state, env_state)
+        _, example, _ = agent.observe(state, carry, env_state, jnp.zeros((N, 2)), env_state)
+        buffers = agent.init_buffer(example, 100)
+
+        def body(c, k):
+            env_state, carry, buffers = c
+            before = carry
+            action, carry = agent.act(state, carry, env_state, k, jnp.int32(10**6))
+            nxt = wrapped.step(env_state, action)
+            carry, item, _ = agent.observe(state, carry, env_state, action, nxt)
+            record = {
+                "seg_step": before.seg_step,
+                "z": before.kalman.z_mean,
+                "state": agent.state_of(env_state.obs),
+                "subgoal": item[0].subgoal,
+                "high_action": carry.high_action,
+                "reward": nxt.reward,
+                "success": nxt.metrics["success"],
+                "done": nxt.done,
+                "final_obs": nxt.info["final_obs"],
+                "obs": env_state.obs,
+            }
+            return (nxt, carry, agent.store(buffers, item)), record
+
+        (_, _, buffers), rec = jax.lax.scan(
+            body, (env_state, carry, buffers), jax.random.split(k_run, STEPS)
+        )
+        return state, buffers, rec
+
+    state, buffers, rec = jax.jit(run)(jax.random.PRNGKey(3))
+    return {
+        "agent": agent,
+        "state": state,
+        "buffers": buffers,
+        "rec": jax.tree.map(np.asarray, rec),
+    }
+
+
+def test_subgoal_is_held_exactly_k_steps_and_relabelled_at_segment_starts(rollout):
+    rec, cfg = rollout["rec"], rollout["agent"].config
+    t_in_episode = np.arange(STEPS) % EPISODE
+    expected_seg_step = t_in_episode % K  # segments of 10, 10 and 5 (cut by the episode end)
+    assert np.array_equal(rec["seg_step"], np.repeat(expected_seg_step[:, None], N, 1))
+    for t in range(STEPS):
+        if expected_seg_step[t] == 0:  # a new subgoal: clip(z_t + a)
+            want = np.clip(
+                rec["z"][t] + rec["high_action"][t], -cfg.subgoal_range, cfg.subgoal_range
+            )
+            np.testing.assert_allclose(rec["subgoal"][t], want, rtol=1e-6, atol=1e-6)
+            if t > 0:
+                assert np.all(np.abs(rec["subgoal"][t] - rec["subgoal"][t - 1]) > 0)
+        else:  # held
+            assert np.array_equal(rec["subgoal"][t], rec["subgoal"][t - 1])
+    assert np.all(np.abs(rec["high_action"]) <= cfg.high_action_range)
+
+
+def test_high_level_transitions_sum_the_segment_rewards(rollout):
+    rec, high = rollout["rec"], rollout["buffers"].high
+    ends = [t for t in range(STEPS) if (t % EPISODE) % K == K - 1 or t % EPISODE == EPISODE - 1]
+    assert ends == [9, 19, 24, 34, 44, 49, 59]
+    assert int(high.size) == len(ends)
+    starts = [0] + [e + 1 for e in ends[:-1]]
+    assert sum(rec["success"].ravel()) > 0  # the check below exercises the cut at success
+    for j, (s, e) in enumerate(zip(starts, ends, strict=True)):
+        r, succ = rec["reward"][s : e + 1], rec["success"][s : e + 1]
+        before = np.concatenate([np.zeros((1, N)), np.maximum.accumulate(succ, 0)[:-1]])
+        # official semantics: env rewards summed until the first success in the segment
+        np.testing.assert_allclose(high.data.reward[:, j], np.sum(r * (1 - before), 0), rtol=1e-5)
+        np.testing.assert_array_equal(high.data.discount[:, j], 1.0 - succ.max(0))
+        np.testing.assert_array_equal(high.data.obs[:, j], rec["obs"][s])
+        np.testing.assert_array_equal(high.data.next_obs[:, j], rec["final_obs"][e])
+        np.testing.assert_array_equal(high.data.action[:, j], rec["high_action"][s])
+    no_success = rec["success"][starts[0] : ends[0] + 1].max(0) == 0
+    np.testing.assert_allclose(
+        high.data.reward[no_success, 0], rec["reward"][: ends[0] + 1, no_success].sum(0), rtol=1e-5
+    )
+
+
+def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(rollout):
+    agent, state, low = rollout["agent"], rollout["state"], rollout["buffers"].low
+    key, b = jax.random.PRNGKey(11), 64
+    batch = jax.device_get(agent.low_batch(state, low, key, b))
+    env, start = jax.device_get(replay.sample_indices(low, key, b, window=T))
+    data = jax.tree.map(np.asarray, low.data)
+    amp, ell, noise = (float(v) for v in state.gp.positive())
+    oldest = int(low.head) - int(low.size)
+    crossed = 0
+    for i in range(b):
+        cols = (oldest + start[i] + np.arange(T)) % low.capacity
+        e = env[i]
+        states, done = data.state[e, cols], data.done[e, cols]
+        target = data.next_state[e, cols[-1]]
+        window = [target]
+        for m in range(T - 1, 0, -1):  # states[m], walking back while in the same episode
+            if done[m : T - 1].any():
+                break
+            window.insert(0, states[m])
+        crossed += len(window) < T
+        x = np.stack(window).astype(np.float64)
+        f = np.asarray(agent.encode(state.encoder_params, jnp.asarray(x, jnp.float32)), np.float64)
+        z = posterior_last(x, f, amp, ell, noise)
+        g = data.subgoal[e, cols[-1]]
+        np.testing.assert_allclose(batch.reward[i], -np.linalg.norm(z - g), rtol=2e-4, atol=2e-5)
+        np.testing.assert_array_equal(batch.obs[i], np.concatenate([states[-1], g]))
+        np.testing.assert_array_equal(batch.next_obs[i], np.concatenate([target, g]))
+    assert crossed > 0  # some windows were cut at an episode start
+
+
+def test_rollout_latents_are_the_kalman_filter_of_each_episode(rollout):
+    agent, state, rec = rollout["agent"], rollout["state"], rollout["rec"]
+    amp, ell, noise = state.gp.positive()
+    for first in (0, EPISODE):
+        s = rec["state"][first : first + EPISODE]  # [T, N, S]
+        deltas = np.linalg.norm(np.diff(s, axis=0), axis=-1)
+        deltas = np.concatenate([np.zeros((1, N)), deltas]).T  # [N, T]
+        f = agent.encode(state.encoder_params, jnp.asarray(s.transpose(1, 0, 2)))
+        mean, _ = kalman.filter(deltas, f, amp, ell, noise)
+        np.testing.assert_allclose(
+            rec["z"][first : first + EPISODE], np.asarray(mean).transpose(1, 0, 2), atol=2e-5
+        )
+
+
+def test_online_latent_equals_the_batch_posterior_of_the_prefix_in_1d():
+    agent = HLPSAgent(small_config(), state_size=1, goal_dim=1, action_size=1)
+    state = agent.create(jax.random.PRNGKey(0))
+    x = np.cumsum(np.random.default_rng(0).uniform(0.05, 1.5, 12))[:, None]  # ordered 1-D
+    amp, ell, noise = (float(v) for v in state.gp.positive())
+    f = np.asarray(agent.encode(state.encoder_params, jnp.asarray(x, jnp.float32)), np.float64)
+    belief = agent.kalman_start(state, jnp.asarray(x[:1], jnp.float32))
+    for t in range(len(x)):
+        if t:
+            belief = agent.kalman_step(
+                state,
+                belief,
+                jnp.asarray(x[t - 1 : t], jnp.float32),
+                jnp.asarray(x[t : t + 1], jnp.float32),
+            )
+        want = posterior_last(x[: t + 1], f[: t + 1], amp, ell, noise)
+        np.testing.assert_allclose(np.asarray(belief.z_mean)[0], want, rtol=1e-4, atol=1e-5)
+
+
+def test_gp_changes_only_when_a_multiple_of_m_env_steps_is_crossed(rollout):
+    agent, state, buffers = rollout["agent"], rollout["state"], rollout["buffers"]
+    update = jax.jit(lambda s, e: agent.update(s, buffers, jax.random.PRNGKey(5), 2, e))
+    m, k = agent.config.gp_every, agent.config.k
+    seen = []
+    for e in (0, 4, 8, 12, 16, 20, 36):
+        new, metrics = update(state, jnp.int32(e))
+        n_gp, n_high = int(due(e, N, m)), int(due(e, N, k))
+        seen.append(n_gp)
+        assert int(new.gp_steps) == n_gp
+        moved = not all(
+            np.array_equal(a, b)
+            for a, b in zip(jax.tree.leaves(new.gp), jax.tree.leaves(state.gp), strict=True)
+        )
+        assert moved == (n_gp > 0), e
+        assert float(metrics["high_updates"]) == n_high
+        assert int(new.high.steps) == n_high and int(new.low.steps) == 2
+        assert not np.array_equal(  # the encoder learns every step
+            jax.tree.leaves(new.encoder_params)[0], jax.tree.leaves(state.encoder_params)[0]
+        )
+    assert seen == [0, 1, 1, 0, 1, 1, 0]  # ⌊(e+4)/6⌋ − ⌊e/6⌋ for e = 0, 4, 8, 12, 16, 20, 36
+
+
+class CountingPointMaze(envs.PointMazeEnv):
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.step_traces = 0
+
+    def step(self, state, action):
+        self.step_traces += 1
+        return super().step(state, action)
+
+
+def tiny_config(**kw):
+    cfg = preset("pointmaze", "hlps")
+    return with_overrides(
+        cfg,
+        {
+            "seeds": 2,
+            "num_envs": 4,
+            "steps": 800,
+            "eval_every": 400,
+            "eval_episodes": 2,
+            "learning_starts": 200,
+            "batch_size": 32,
+            "env": {"episode_length": 50},
+            "hlps": {
+                "encoder_batch": 16,
+                "high_batch": 16,
+                "high_random_steps": 400,
+                "low": {"hidden": (16, 16)},
+                "high": {"hidden": (16, 16)},
+            },
+            **kw,
+        },
+    )
+
+
+@pytest.fixture(scope="session")
+def hlps_run(tmp_path_factory):
+    cfg = tiny_config()
+    env = CountingPointMaze(**cfg.env.options("pointmaze"))
+    fn = train.make_train(cfg, env)
+    run_dir = tmp_path_factory.mktemp("hlps") / "run"
+    state, rows = fn(run_dir=run_dir, log=lambda *_: None)
+    return {"cfg": cfg, "env": env, "train": fn, "state": state, "rows": rows, "dir": run_dir}
+
+
+def test_two_seed_run_logs_hlps_metrics_and_latents(hlps_run):
+    rows, run_dir = hlps_run["rows"], hlps_run["dir"]
+    assert hlps_run["env"].step_traces == 2  # one interval program, one evaluation program
+    assert [(r["env_steps"], r["seed"]) for r in rows] == [(400, 0), (400, 1), (800, 0), (800, 1)]
+    for r in rows:
+        for key in (
+            "low_critic_loss",
+            "high_critic_loss",
+            "repr_loss",
+            "gp_lengthscale",
+            "subgoal_distance",
+            "high_alpha",
+        ):
+            assert np.isfinite(r[key]), (key, r)
+        assert r["high_alpha"] == pytest.approx(0.2)
+    with open(run_dir / "metrics.csv") as f:
+        header = next(csv.reader(f))
+    assert "repr_loss" in header and "gp_noise" in header and "critic_loss" not in header
+    files = sorted(p.name for p in (run_dir / "latents").iterdir())
+    assert files == [f"step{s:09d}_seed{i}.npz" for s in (400, 800) for i in (0, 1)]
+    z = np.load(run_dir / "latents" / files[-1])
+    assert (
+        z["z"].shape == (50, 4, 2)
+        and z["subgoal"].shape == (50, 4, 2)
+        and z["xy"].shape == (50, 4, 2)
+    )
+    state = hlps_run["state"]
+    # updates start with the training step that reaches learning_starts (env step 196 → 200)
+    assert int(state.seeds.agent.gp_steps[0]) == 800 // 20 - 196 // 20
+    w = jax.tree.leaves(state.seeds.agent.encoder_params)[0]
+    assert not np.allclose(w[0], w[1])  # independent seeds
+
+
+def test_hlps_resume_is_bit_identical(hlps_run, tmp_path):
+    fn, quiet = hlps_run["train"], (lambda *_: None)
+    fn(run_dir=tmp_path / "a", steps=400, log=quiet)
+    resumed, _ = fn(run_dir=tmp_path / "a", steps=800, log=quiet)
+    la, lb = jax.tree.leaves(resumed), jax.tree.leaves(hlps_run["state"])
+    assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(la, lb, strict=True))
+    assert hlps_run["env"].step_traces == 2
+
+
+def test_config_rejects_windows_longer_than_the_warm_up():
+    with pytest.raises(ValueError, match="learning_starts 10 is shorter than one HLPS triplet"):
+        tiny_config(learning_starts=10).validate()
+    with pytest.raises(ValueError, match="hlps.k must be >= 1"):
+        with_overrides(tiny_config(), {"hlps": {"k": 0}}).validate()
+
+
+def test_init_from_transfers_encoder_gp_and_low_level_only(hlps_run):
+    from hlps_jax.checkpoint import Checkpointer
+
+    # pointmaze → point: the same robot (a 2-d point) on another task, like Fall → Push
+    cfg = with_overrides(
+        tiny_config(), {"task": "point", "seeds": 3, "init_from": str(hlps_run["dir"])}
+    )
+    programs = train.Programs(cfg)
+    fresh = programs.init(jax.random.PRNGKey(1))
+    moved = train.transfer(programs, fresh, cfg)
+    source = hlps_run["state"].seeds.agent  # == its latest checkpoint (saved at the end)
+    assert Checkpointer(hlps_run["dir"] / "checkpoints").latest_step() == int(
+        hlps_run["state"].step
+    )
+    for name in ("encoder_params", "gp", "low"):
+        for a, b in zip(
+            jax.tree.leaves(getattr(moved.seeds.agent, name)),
+            jax.tree.leaves(getattr(source, name)),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[np.array([0, 1, 0])])
+    for a, b in zip(
+        jax.tree.leaves(moved.seeds.agent.high),
+        jax.tree.leaves(fresh.seeds.agent.high),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the Kalman carry restarts with the transferred φ
+    agent = programs.agent
+    want = jax.vmap(agent.init_carry)(moved.seeds.agent, moved.seeds.env_state)
+    np.testing.assert_allclose(moved.seeds.carry.kalman.mean, want.kalman.mean, rtol=1e-6)
+    with pytest.raises(ValueError, match="no run at"):
+        train.check_init_from(with_overrides(cfg, {"init_from": "/nonexistent/run"}))
+
+
+def test_make_eval_prints_success_and_writes_a_rollout_gif(hlps_run, tmp_path, capsys):
+    from PIL import Image
+
+    from hlps_jax import evaluate
+
+    out = tmp_path / "roll.gif"
+    rc = evaluate.main(["--run", str(hlps_run["dir"]), "--renderer", "topdown", "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "checkpoint at 800 env steps" in text and "seed 1: eval goal" in text
+    with Image.open(out) as gif:
+        assert gif.n_frames == 51 and gif.size == (320, 320)  # start + 50 steps
+    assert evaluate.main(["--run", str(tmp_path / "missing")]) == 2
+    assert "no run at" in capsys.readouterr().err
