@@ -5,13 +5,17 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
 TASK   ?= antmaze
-AGENT  ?= sac
+AGENT  ?= hlps
 STEPS  ?= 10000
 SEEDS  ?= 1
 RUN    ?=
+NOISE  ?=
+REWARD ?=
+IMAGE  ?=
 ARGS   ?=
 
-.PHONY: install test bench bench-gp bench-env bench-train check-walls train lint clean
+.PHONY: install test bench bench-gp bench-env bench-train bench-hlps check-walls check-learning \
+	train eval lint clean
 
 install: $(STAMP)
 
@@ -24,7 +28,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
-bench: bench-gp bench-env bench-train
+bench: bench-gp bench-env bench-train bench-hlps
 
 bench-gp: $(STAMP)
 	$(PY) -m experiments.bench_gp
@@ -35,13 +39,26 @@ bench-env: $(STAMP)
 bench-train: $(STAMP)
 	$(PY) -m experiments.bench_train
 
+bench-hlps: $(STAMP)
+	$(PY) -m experiments.bench_hlps
+
+# HLPS on the point-mass U-maze: prints its curve, exit 0 at >= 0.8 eval success.
+check-learning: $(STAMP)
+	$(PY) -m experiments.check_learning $(ARGS)
+
+# make eval RUN=antpush_hlps: success rates of the latest checkpoint and a rollout GIF
+eval: $(STAMP)
+	$(PY) -m hlps_jax.evaluate --run $(RUN) $(ARGS)
+
 check-walls: $(STAMP)
 	$(PY) -m experiments.check_walls
 
-# make train TASK=antmaze AGENT=sac STEPS=10000 SEEDS=1 RUN=name ARGS="--num-envs 64 ..."
+# make train TASK=antpush AGENT=hlps STEPS=10000 SEEDS=1 RUN=name NOISE=0.1 REWARD=sparse
+#            IMAGE=true ARGS="--num-envs 64 ..."
 train: $(STAMP)
 	$(PY) -m hlps_jax.train --task $(TASK) --agent $(AGENT) --steps $(STEPS) --seeds $(SEEDS) \
-	  $(if $(RUN),--run $(RUN)) $(ARGS)
+	  $(if $(RUN),--run $(RUN)) $(if $(NOISE),--env.xy-noise $(NOISE)) \
+	  $(if $(REWARD),--env.reward $(REWARD)) $(if $(IMAGE),--env.image $(IMAGE)) $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check hlps_jax envs experiments tests

@@ -1,0 +1,211 @@
+"""make bench-hlps: HLPS env steps/s *with learning* against the flat SAC of the same trainer
+(same task, N envs, low-level batch and update ratio), and against the update-rate ceiling —
+a bare loop of back-to-back SAC updates of the same network and batch sizes, measured in the
+same run; plus 1 vs S vmapped seeds.
+
+At the paper's ratios every env step costs one low-level SAC update and one encoder step (plus
+1/k high-level and 1/m GP steps), so a training step of N envs runs ``round(utd·N)``
+sequential SAC-sized updates: the ceiling in env steps/s is the bare update rate × N / U.
+
+    python -m experiments.bench_hlps                     # CPU: N = 16
+    python -m experiments.bench_hlps --envs 16,256,2048  # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import numpy as np
+
+from experiments import benchlib
+
+HIDDEN = (256, 256, 256)
+
+
+def _config(task, agent, n, batch, seeds, steps):
+    from hlps_jax.config import preset, with_overrides
+
+    cfg = preset(task, agent)
+    span = cfg.hlps.triplet_window + 1
+    return with_overrides(
+        cfg,
+        {
+            "num_envs": n,
+            "batch_size": batch,
+            "utd": 1.0,
+            "seeds": seeds,
+            # updates (and, for HLPS, the high-level policy) from the first timed step on
+            "learning_starts": span * n,
+            "buffer_size": max(64 * n, 2 * batch, 8192, 2 * span * n),
+            "steps": steps * n,
+            "eval_every": steps * n,
+            "sac": {"hidden": HIDDEN},
+            "hlps": {"high_random_steps": 0, "low": {"hidden": HIDDEN}, "high": {"hidden": HIDDEN}},
+            "env": {"xy_noise": 0.1},
+        },
+    )
+
+
+def measure_trainer(env, task, agent, n, batch, seeds, steps) -> dict:
+    """Env steps/s (all seeds together) of the compiled interval program, after one warm-up
+    interval that fills the buffer past the warm-up."""
+    from hlps_jax.train import Programs
+
+    cfg = _config(task, agent, n, batch, seeds, steps)
+    programs = Programs(cfg, env)
+    t0 = time.perf_counter()
+    state = programs.init(jax.random.PRNGKey(0))
+    interval, _ = programs.compiled(state)
+    warm = max(steps, cfg.hlps.triplet_window + 2)
+    for _ in range(-(-warm // steps)):
+        state, _ = interval(state, steps)
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, sums = interval(state, steps)
+    jax.block_until_ready(sums)
+    dt = time.perf_counter() - t0
+    key = "low_critic_loss" if agent == "hlps" else "critic_loss"
+    assert np.all(np.isfinite(sums[key])), "non-finite loss in the benchmark"
+    assert np.all(sums["updates"] == steps * cfg.updates_per_step), "not all steps updated"
+    return {
+        "sps": steps * n * seeds / dt,
+        "compile_s": compile_s,
+        "timed_s": dt,
+        "updates_per_step": cfg.updates_per_step,
+    }
+
+
+def measure_update_ceiling(obs_size, action_size, batch, updates) -> dict:
+    """Back-to-back SAC updates (3×256, batch ``batch``) on a fixed batch: updates/s."""
+    import jax.numpy as jnp
+
+    from hlps_jax import sac
+    from hlps_jax.types import Transition
+
+    cfg = sac.SACConfig(hidden=HIDDEN)
+    ones = jnp.ones(action_size)
+    state = sac.create(jax.random.PRNGKey(0), cfg, obs_size, -ones, ones)
+    k = jax.random.split(jax.random.PRNGKey(1), 3)
+    data = Transition(
+        obs=jax.random.normal(k[0], (batch, obs_size)),
+        action=jax.random.uniform(k[1], (batch, action_size), minval=-1),
+        reward=jax.random.normal(k[2], (batch,)),
+        next_obs=jax.random.normal(k[0], (batch, obs_size)),
+        discount=jnp.ones(batch),
+    )
+
+    @jax.jit
+    def loop(state, key):
+        def body(s, k):
+            s, m = sac.update(s, data, k)
+            return s, m["critic_loss"]
+
+        return jax.lax.scan(body, state, jax.random.split(key, updates))
+
+    timing = benchlib.time_compiled(loop, state, jax.random.PRNGKey(2), repeats=3)
+    return {"updates_per_s": updates / timing["median_s"], "median_s": timing["median_s"]}
+
+
+def main(argv=None) -> None:
+    import envs
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="antpush", choices=list(envs.names()))
+    parser.add_argument("--envs", default="16", help="comma list of N")
+    parser.add_argument("--batch", type=int, default=128, help="low-level (and flat) batch")
+    parser.add_argument("--steps", type=int, default=20, help="timed training steps")
+    parser.add_argument("--seeds", type=int, default=10, help="S for the 1-vs-S seed row")
+    parser.add_argument("--seeds-envs", type=int, default=16, help="N for the seed rows")
+    parser.add_argument("--no-seed-rows", action="store_true")
+    parser.add_argument("--no-flat", action="store_true")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--tag", default="")
+    args = parser.parse_args(argv)
+    try:
+        ns = [int(x) for x in args.envs.split(",") if x]
+    except ValueError:
+        parser.error(f"--envs must be comma-separated integers, got {args.envs!r}")
+    if not ns or min(ns) < 1 or args.steps < 1 or args.seeds < 1:
+        parser.error("--envs, --steps and --seeds must be >= 1")
+
+    env = envs.make(args.task)
+    rows, single = [], {}
+    for n in ns:
+        hlps = single[n] = measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
+        u = hlps["updates_per_step"]
+        low_obs = env.observation_size - env.goal_dim + 2
+        ceiling = measure_update_ceiling(low_obs, env.action_size, args.batch, u * args.steps)
+        ceiling_sps = ceiling["updates_per_s"] * n / u
+        row = {
+            "what": "1 seed",
+            "n": n,
+            "hlps_sps": hlps["sps"],
+            "hlps_compile_s": hlps["compile_s"],
+            "ceiling_sps": ceiling_sps,
+            "of_ceiling": hlps["sps"] / ceiling_sps,
+            "sac_update_ms": 1e3 / ceiling["updates_per_s"],
+        }
+        if not args.no_flat:
+            flat = measure_trainer(env, args.task, "sac", n, args.batch, 1, args.steps)
+            row.update(flat_sps=flat["sps"], of_flat=hlps["sps"] / flat["sps"])
+        rows.append(row)
+        print(row, flush=True)
+        _write(args, rows, partial=True)
+    if not args.no_seed_rows:
+        n = args.seeds_envs
+        one = single.get(n) or measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
+        many = measure_trainer(env, args.task, "hlps", n, args.batch, args.seeds, args.steps)
+        rows.append(
+            {
+                "what": f"{args.seeds} seeds vs 1",
+                "n": n,
+                "hlps_sps": many["sps"],
+                "hlps_compile_s": many["compile_s"],
+                "one_seed_sps": one["sps"],
+                "seed_ratio": many["sps"] / one["sps"],
+            }
+        )
+        print(rows[-1], flush=True)
+
+    print(
+        f"\nHLPS with learning on {args.task}: low-level batch {args.batch}, 1 update per env "
+        f"step, {HIDDEN} networks, env steps/s ({jax.devices()[0].device_kind})"
+    )
+    benchlib.print_table(
+        rows,
+        [
+            ("what", "run", "s"),
+            ("n", "N", "d"),
+            ("hlps_sps", "HLPS", ",.0f"),
+            ("flat_sps", "flat SAC", ",.0f"),
+            ("of_flat", "x flat", ".2f"),
+            ("ceiling_sps", "ceiling", ",.0f"),
+            ("of_ceiling", "x ceiling", ".2f"),
+            ("sac_update_ms", "update ms", ".2f"),
+            ("one_seed_sps", "1 seed", ",.0f"),
+            ("seed_ratio", "x 1 seed", ".2f"),
+            ("hlps_compile_s", "compile s", ".1f"),
+        ],
+    )
+    print("wrote", _write(args, rows, partial=False))
+
+
+def _write(args, rows, partial: bool):
+    record = {
+        "benchmark": "hlps",
+        "task": args.task,
+        "batch": args.batch,
+        "timed_steps": args.steps,
+        "hidden": HIDDEN,
+        "partial": partial,
+        "rows": rows,
+        "environment": benchlib.environment(),
+    }
+    return benchlib.write_json("hlps", record, args.out, args.tag)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,98 @@
+"""``make check-learning``: HLPS on ``pointmaze`` (a point mass in the U-maze) with its preset,
+printing the evaluation curve. It passes (exit 0) when the mean eval-goal success over the
+seeds reaches ``--target`` (0.8) at some evaluation within the step budget; a learning check
+anyone can run on a CPU, not a timed test.
+
+    python -m experiments.check_learning [--steps 100000] [--seeds 2] [--target 0.8]
+        [--set hlps.k=5 --set num_envs=16 ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import sys
+import time
+
+import numpy as np
+
+from hlps_jax import train
+from hlps_jax.config import preset, with_overrides
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="pointmaze")
+    parser.add_argument("--agent", default="hlps")
+    parser.add_argument("--steps", type=int, default=None, help="default: the task preset's")
+    parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--target", type=float, default=0.8)
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="dotted config override, e.g. hlps.high.learn_alpha=True (Python literals)",
+    )
+    args = parser.parse_args(argv)
+    config = with_overrides(preset(args.task, args.agent), {"seeds": args.seeds, "seed": args.seed})
+    for item in args.set:
+        name, _, text = item.partition("=")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        node: dict = {}
+        tree = node
+        *parents, leaf = name.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+        config = with_overrides(config, tree)
+    if args.steps is not None:
+        config = with_overrides(config, {"steps": args.steps})
+    config.validate()
+    if args.set:
+        print("overrides: " + ", ".join(args.set))
+    print(
+        f"check-learning: {args.agent} on {args.task}, {config.steps} env steps x {config.seeds} "
+        f"seeds, {config.num_envs} envs, target eval success {args.target}"
+    )
+    t0 = time.perf_counter()
+    fn = train.make_train(config)
+    header = (
+        f"{'env_steps':>9} {'eval_goal':>9} {'random':>7} {'repr':>7} {'|z-g|':>7} {'steps/s':>8}"
+    )
+    print(header)
+    best = 0.0
+
+    def log(line):
+        print(f"  {line}")
+
+    _, rows = fn(log=log)
+    by_step: dict[int, list] = {}
+    for r in rows:
+        by_step.setdefault(r["env_steps"], []).append(r)
+    for step, rs in sorted(by_step.items()):
+
+        def mean(k, rs=rs):
+            return float(np.nanmean([r.get(k, np.nan) for r in rs]))
+
+        best = max(best, mean("success_eval_goal"))
+        print(
+            f"{step:>9d} {mean('success_eval_goal'):>9.2f} {mean('success_random_goal'):>7.2f} "
+            f"{mean('repr_loss'):>7.3f} {mean('subgoal_distance'):>7.2f} "
+            f"{mean('env_steps_per_s'):>8.0f}"
+        )
+    wall = time.perf_counter() - t0
+    ok = best >= args.target
+    print(
+        f"best mean eval-goal success {best:.2f} (target {args.target}) in {wall:.0f} s: "
+        f"{'PASS' if ok else 'FAIL'}"
+    )
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
