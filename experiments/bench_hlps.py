@@ -6,6 +6,7 @@ same run; plus 1 vs S vmapped seeds.
 At the paper's ratios every env step costs one low-level SAC update and one encoder step (plus
 1/k high-level and 1/m GP steps), so a training step of N envs runs ``round(utd·N)``
 sequential SAC-sized updates: the ceiling in env steps/s is the bare update rate × N / U.
+The N env steps alone are timed too, and the ceiling with them paid in sequence.
 
     python -m experiments.bench_hlps                     # CPU: N = 16
     python -m experiments.bench_hlps --envs 16,256,2048  # GPU
@@ -109,6 +110,30 @@ def measure_update_ceiling(obs_size, action_size, batch, updates) -> dict:
     return {"updates_per_s": updates / timing["median_s"], "median_s": timing["median_s"]}
 
 
+def measure_env(env, n, steps) -> dict:
+    """Env steps/s of the N vectorised env steps alone (uniform random actions, the real
+    auto-reset): what every training step pays before any update."""
+    import jax.numpy as jnp
+
+    import envs
+
+    wrapped = envs.VmapAutoReset(env)
+
+    def run(key):
+        k_reset, k_act = jax.random.split(key)
+        state = wrapped.reset(jax.random.split(k_reset, n))
+
+        def body(state, k):
+            a = jax.random.uniform(k, (n, env.action_size), minval=-1.0)
+            state = wrapped.step(state, a)
+            return state, jnp.sum(state.reward)
+
+        return jax.lax.scan(body, state, jax.random.split(k_act, steps))[1]
+
+    timing = benchlib.time_compiled(run, jax.random.PRNGKey(0), repeats=3)
+    return {"sps": steps * n / timing["median_s"]}
+
+
 def main(argv=None) -> None:
     import envs
 
@@ -139,6 +164,9 @@ def main(argv=None) -> None:
         low_obs = env.observation_size - env.goal_dim + 2
         ceiling = measure_update_ceiling(low_obs, env.action_size, args.batch, u * args.steps)
         ceiling_sps = ceiling["updates_per_s"] * n / u
+        env_sps = measure_env(env, n, args.steps)["sps"]
+        # The same ceiling when the env steps are paid too (sequentially, as in one step).
+        with_env = 1.0 / (1.0 / ceiling_sps + 1.0 / env_sps)
         row = {
             "what": "1 seed",
             "n": n,
@@ -147,6 +175,9 @@ def main(argv=None) -> None:
             "ceiling_sps": ceiling_sps,
             "of_ceiling": hlps["sps"] / ceiling_sps,
             "sac_update_ms": 1e3 / ceiling["updates_per_s"],
+            "env_sps": env_sps,
+            "ceiling_with_env_sps": with_env,
+            "of_ceiling_with_env": hlps["sps"] / with_env,
         }
         if not args.no_flat:
             flat = measure_trainer(env, args.task, "sac", n, args.batch, 1, args.steps)
@@ -185,6 +216,8 @@ def main(argv=None) -> None:
             ("ceiling_sps", "ceiling", ",.0f"),
             ("of_ceiling", "x ceiling", ".2f"),
             ("sac_update_ms", "update ms", ".2f"),
+            ("env_sps", "env only", ",.0f"),
+            ("of_ceiling_with_env", "x (ceiling+env)", ".2f"),
             ("one_seed_sps", "1 seed", ",.0f"),
             ("seed_ratio", "x 1 seed", ".2f"),
             ("hlps_compile_s", "compile s", ".1f"),

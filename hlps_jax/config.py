@@ -222,12 +222,15 @@ PRESETS: dict[str, dict] = {
     },
     # The point mass in the U-maze (100-step episodes, 24 steps on the shortest eval path):
     # the cheap learning check of HLPS (`make check-learning`). Segments of k = 10 steps,
-    # a GP step every 20, smaller networks, and a kernel lengthscale for 2-d positions.
+    # a GP step every 20, smaller networks, a kernel lengthscale for 2-d positions, and a
+    # learned high-level α: with 10-step segments the high level's rewards are 5× smaller
+    # than the Ant's, and the official fixed α = 0.2 made its entropy bonus outweigh them
+    # (measured: eval-goal success 0 at 100k steps with it, 0.2 at 120k without).
     "pointmaze": {
         "num_envs": 8,
         "learning_starts": 2_000,
         "eval_every": 10_000,
-        "steps": 100_000,
+        "steps": 250_000,
         "sac": {"hidden": (128, 128)},
         "td3": {"hidden": (128, 128)},
         "hlps": {
@@ -237,11 +240,21 @@ PRESETS: dict[str, dict] = {
             "high_action_range": 5.0,
             "gp_lengthscale": 2.0,
             "low": {"hidden": (128, 128)},
-            "high": {"hidden": (128, 128)},
+            "high": {"hidden": (128, 128), "learn_alpha": True},
         },
     },
-    # FourRooms: 1000-step episodes come from the task itself (envs.tasks).
+    # FourRooms: 1000-step episodes come from the task itself (envs.tasks). The official
+    # code counts warm-ups in episodes (φ/GP updates from episode 11, uniform high-level
+    # actions for 300 episodes), so they double here.
+    "antfourrooms": {"learning_starts": 10_000, "hlps": {"high_random_steps": 300_000}},
 }
+# The 500-step Ant tasks keep the HLPS defaults, all from the official code where the paper
+# is silent: warm-up 5 000 env steps (φ/GP updates from episode 11), uniform high-level
+# actions for 150 000 (300 episodes), batches 128 (both levels) and 100 (encoder), buffers
+# 10⁶ low-level transitions and 10⁵ segments, one low-level and one encoder update per env
+# step (the paper's Algorithm 1; the official DDPG low level did 0.4).
+for _task in ("antmaze", "antmaze_large", "antpush", "antfall"):
+    PRESETS.setdefault(_task, {})
 
 
 # Per-agent presets, applied after the defaults and before the task preset.

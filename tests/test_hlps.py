@@ -251,7 +251,7 @@ def tiny_config(**kw):
                 "high_batch": 16,
                 "high_random_steps": 400,
                 "low": {"hidden": (16, 16)},
-                "high": {"hidden": (16, 16)},
+                "high": {"hidden": (16, 16), "learn_alpha": False},  # the official fixed α
             },
             **kw,
         },
