@@ -12,6 +12,7 @@ RUN    ?=
 NOISE  ?=
 REWARD ?=
 IMAGE  ?=
+EVAL   ?=
 ARGS   ?=
 
 .PHONY: install test bench bench-gp bench-env bench-train bench-hlps check-walls check-learning \
@@ -54,11 +55,12 @@ check-walls: $(STAMP)
 	$(PY) -m experiments.check_walls
 
 # make train TASK=antpush AGENT=hlps STEPS=10000 SEEDS=1 RUN=name NOISE=0.1 REWARD=sparse
-#            IMAGE=true ARGS="--num-envs 64 ..."
+#            IMAGE=true EVAL=5000 ARGS="--num-envs 64 ..."
 train: $(STAMP)
 	$(PY) -m hlps_jax.train --task $(TASK) --agent $(AGENT) --steps $(STEPS) --seeds $(SEEDS) \
 	  $(if $(RUN),--run $(RUN)) $(if $(NOISE),--env.xy-noise $(NOISE)) \
-	  $(if $(REWARD),--env.reward $(REWARD)) $(if $(IMAGE),--env.image $(IMAGE)) $(ARGS)
+	  $(if $(REWARD),--env.reward $(REWARD)) $(if $(IMAGE),--env.image $(IMAGE)) \
+	  $(if $(EVAL),--eval-every $(EVAL)) $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check hlps_jax envs experiments tests

@@ -459,6 +459,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
                     log(
                         f"env steps {env_steps:>9d}  {sps:8.0f} steps/s  "
                         f"eval success {success:.2f} (mean of {cfg.seeds} seeds)"
+                        + _progress_extras(rows)
                     )
         finally:
             if bar is not None:
@@ -571,6 +572,21 @@ class _Bar:
 
     def close(self):
         self.progress.stop()
+
+
+def _progress_extras(rows) -> str:
+    """Learning signals worth a glance before success rates move (HLPS: the representation
+    loss and how close the low level gets to its subgoals), means over seeds."""
+    parts = []
+    for key, label in (
+        ("train_success", "train success"),
+        ("repr_loss", "repr loss"),
+        ("subgoal_distance", "|z-g| at segment end"),
+    ):
+        values = [r[key] for r in rows if key in r and math.isfinite(r[key])]
+        if values:
+            parts.append(f"{label} {np.mean(values):.3f}")
+    return ("  " + "  ".join(parts)) if parts else ""
 
 
 def _progress(enabled, total, done):
