@@ -35,6 +35,14 @@ def check_task_options(reward: str, xy_noise: float, episode_length: int | None)
         raise ValueError(f"episode_length must be >= 1, got {episode_length}")
 
 
+def sample_in_cells(rng: jax.Array, centers: jax.Array, half: float) -> jax.Array:
+    """A point ``[2]`` uniform in one of the cells ``centers [K, 2]`` (a cell drawn uniformly,
+    then ``U(±half)`` on x and y around its centre)."""
+    k_cell, k_xy = jax.random.split(rng)
+    cell = jax.random.randint(k_cell, (), 0, centers.shape[0])
+    return centers[cell] + jax.random.uniform(k_xy, (2,), minval=-half, maxval=half)
+
+
 def _tent(u: jax.Array) -> jax.Array:
     """Overlap length of two unit intervals whose centres are ``u`` apart."""
     return jnp.maximum(0.0, 1.0 - jnp.abs(u))
@@ -160,22 +168,14 @@ class AntMazeEnv(Env):
 
     def sample_goal(self, rng: jax.Array) -> jax.Array:
         """A goal uniform over the free interior cells (walls and chasms excluded)."""
-        k_cell, k_xy = jax.random.split(rng)
-        cell = jax.random.randint(k_cell, (), 0, self._goal_centers.shape[0])
-        xy = self._goal_centers[cell] + jax.random.uniform(
-            k_xy, (2,), minval=-self._goal_half, maxval=self._goal_half
-        )
+        xy = sample_in_cells(rng, self._goal_centers, self._goal_half)
         if self._goal_z is not None:
             return jnp.concatenate([xy, jnp.array([self._goal_z], jnp.float32)])
         return xy
 
     def sample_start(self, rng: jax.Array) -> jax.Array:
         """A torso x, y in a free cell that is neither a wall, a chasm nor a block."""
-        k_cell, k_xy = jax.random.split(rng)
-        cell = jax.random.randint(k_cell, (), 0, self._start_centers.shape[0])
-        return self._start_centers[cell] + jax.random.uniform(
-            k_xy, (2,), minval=-self._start_half, maxval=self._start_half
-        )
+        return sample_in_cells(rng, self._start_centers, self._start_half)
 
     def reset(self, rng: jax.Array) -> State:
         """A training reset: random goal, random start if ``random_start``."""

@@ -15,34 +15,11 @@ from brax.envs.base import Env, State
 from envs.maze_env import check_task_options
 
 
-class PointEnv(Env):
-    """Observation ``[pos (2), goal (2)]``; action ``[2]`` in ``[-1, 1]``.
-
-    Args:
-      reward: ``"dense"`` (−distance) or ``"sparse"`` (1 within ``success_radius``, else 0).
-      xy_noise: σ of Gaussian noise added to the position after every step.
-      random_start: training resets start uniformly in the square (else at the origin).
-      episode_length: time limit in steps.
-      size: half-width of the square; ``max_step``: the largest move per step.
-    """
-
-    def __init__(
-        self,
-        reward: str = "dense",
-        xy_noise: float = 0.0,
-        random_start: bool = True,
-        episode_length: int | None = None,
-        size: float = 2.0,
-        max_step: float = 0.4,
-        success_radius: float = 0.3,
-    ):
-        check_task_options(reward, xy_noise, episode_length)
-        self.reward_type = reward
-        self.xy_noise = float(xy_noise)
-        self.random_start = bool(random_start)
-        self._episode_length = int(episode_length or 25)
-        self.size, self.max_step, self.success_radius = float(size), float(max_step), success_radius
-        self._eval_goal = jnp.array([0.75 * size, 0.75 * size], jnp.float32)
+class PointMassEnv(Env):
+    """What the point-mass tasks share: observation ``[pos (2), goal (2)]``, action ``[2]`` in
+    ``[-1, 1]``, no physics engine (``pipeline_state`` is the position), ``reset_to``, and
+    success within ``self.success_radius``. Subclasses set ``_episode_length``,
+    ``_eval_goal`` and ``success_radius`` and define ``reset``, ``reset_eval`` and ``step``."""
 
     @property
     def observation_size(self) -> int:
@@ -72,18 +49,8 @@ class PointEnv(Env):
     def goal_dim(self) -> int:
         return 2
 
-    def _uniform(self, key):
-        return jax.random.uniform(key, (2,), minval=-self.size, maxval=self.size)
-
-    def reset(self, rng: jax.Array) -> State:
-        k_start, k_goal, k_env = jax.random.split(rng, 3)
-        start = self._uniform(k_start) if self.random_start else jnp.zeros(2)
-        return self.reset_to(k_env, start, self._uniform(k_goal))
-
-    def reset_eval(self, rng: jax.Array) -> State:
-        return self.reset_to(rng, jnp.zeros(2), self._eval_goal)
-
     def reset_to(self, rng: jax.Array, start_xy: jax.Array, goal: jax.Array) -> State:
+        """Reset with the point exactly at ``start_xy`` and ``goal``."""
         pos = jnp.asarray(start_xy, jnp.float32)
         goal = jnp.asarray(goal, jnp.float32)
         distance = jnp.linalg.norm(pos - goal)
@@ -98,6 +65,47 @@ class PointEnv(Env):
 
     def _success(self, distance):
         return (distance < self.success_radius).astype(jnp.float32)
+
+
+class PointEnv(PointMassEnv):
+    """Observation ``[pos (2), goal (2)]``; action ``[2]`` in ``[-1, 1]``.
+
+    Args:
+      reward: ``"dense"`` (−distance) or ``"sparse"`` (1 within ``success_radius``, else 0).
+      xy_noise: σ of Gaussian noise added to the position after every step.
+      random_start: training resets start uniformly in the square (else at the origin).
+      episode_length: time limit in steps.
+      size: half-width of the square; ``max_step``: the largest move per step.
+    """
+
+    def __init__(
+        self,
+        reward: str = "dense",
+        xy_noise: float = 0.0,
+        random_start: bool = True,
+        episode_length: int | None = None,
+        size: float = 2.0,
+        max_step: float = 0.4,
+        success_radius: float = 0.3,
+    ):
+        check_task_options(reward, xy_noise, episode_length)
+        self.reward_type = reward
+        self.xy_noise = float(xy_noise)
+        self.random_start = bool(random_start)
+        self._episode_length = int(episode_length or 25)
+        self.size, self.max_step, self.success_radius = float(size), float(max_step), success_radius
+        self._eval_goal = jnp.array([0.75 * size, 0.75 * size], jnp.float32)
+
+    def _uniform(self, key):
+        return jax.random.uniform(key, (2,), minval=-self.size, maxval=self.size)
+
+    def reset(self, rng: jax.Array) -> State:
+        k_start, k_goal, k_env = jax.random.split(rng, 3)
+        start = self._uniform(k_start) if self.random_start else jnp.zeros(2)
+        return self.reset_to(k_env, start, self._uniform(k_goal))
+
+    def reset_eval(self, rng: jax.Array) -> State:
+        return self.reset_to(rng, jnp.zeros(2), self._eval_goal)
 
     def step(self, state: State, action: jax.Array) -> State:
         rng, k_noise = jax.random.split(state.info["rng"])

@@ -21,10 +21,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env, State
+from brax.envs.base import State
 
 from envs.maze import Maze
-from envs.maze_env import SUCCESS_RADIUS, check_task_options
+from envs.maze_env import SUCCESS_RADIUS, check_task_options, sample_in_cells
+from envs.point import PointMassEnv
 from envs.tasks import TASKS
 
 TASK = TASKS["antmaze"]
@@ -42,7 +43,7 @@ def grid_in_wall(
     return walls[jnp.clip(i, 0, n - 1), jnp.clip(j, 0, m - 1)] | ~inside
 
 
-class PointMazeEnv(Env):
+class PointMazeEnv(PointMassEnv):
     """Observation ``[pos (2), goal (2)]``; action ``[2]`` in ``[-1, 1]``. Build it with
     ``envs.make("pointmaze", ...)``.
 
@@ -89,50 +90,13 @@ class PointMazeEnv(Env):
         self._start_half = max(0.0, s / 2 - 1.2)  # as AntMazeEnv.sample_start
         self._eval_goal = jnp.asarray(TASK.eval_goal, jnp.float32)
 
-    # --- brax Env API -------------------------------------------------------------------
-    @property
-    def observation_size(self) -> int:
-        return 4
-
-    @property
-    def action_size(self) -> int:
-        return 2
-
-    @property
-    def backend(self) -> str:
-        return "none"
-
-    @property
-    def dt(self) -> float:
-        return 1.0
-
-    @property
-    def eval_goal(self) -> jax.Array:
-        return self._eval_goal
-
-    @property
-    def episode_length(self) -> int:
-        return self._episode_length
-
-    @property
-    def goal_dim(self) -> int:
-        return 2
-
     def sample_goal(self, rng: jax.Array) -> jax.Array:
         """A goal uniform over the free interior cells (as the Ant tasks)."""
-        k_cell, k_xy = jax.random.split(rng)
-        cell = jax.random.randint(k_cell, (), 0, self._goal_centers.shape[0])
-        return self._goal_centers[cell] + jax.random.uniform(
-            k_xy, (2,), minval=-self._goal_half, maxval=self._goal_half
-        )
+        return sample_in_cells(rng, self._goal_centers, self._goal_half)
 
     def sample_start(self, rng: jax.Array) -> jax.Array:
         """A start uniform in a free cell, within ``S/2 − 1.2`` of its centre (as the Ants)."""
-        k_cell, k_xy = jax.random.split(rng)
-        cell = jax.random.randint(k_cell, (), 0, self._start_centers.shape[0])
-        return self._start_centers[cell] + jax.random.uniform(
-            k_xy, (2,), minval=-self._start_half, maxval=self._start_half
-        )
+        return sample_in_cells(rng, self._start_centers, self._start_half)
 
     def reset(self, rng: jax.Array) -> State:
         """A training reset: random goal, random start if ``random_start``."""
@@ -143,20 +107,6 @@ class PointMazeEnv(Env):
     def reset_eval(self, rng: jax.Array) -> State:
         """An evaluation reset: the origin and ``eval_goal``."""
         return self.reset_to(rng, jnp.zeros(2), self._eval_goal)
-
-    def reset_to(self, rng: jax.Array, start_xy: jax.Array, goal: jax.Array) -> State:
-        """Reset with the point exactly at ``start_xy`` (a free position) and ``goal``."""
-        pos = jnp.asarray(start_xy, jnp.float32)
-        goal = jnp.asarray(goal, jnp.float32)
-        distance = jnp.linalg.norm(pos - goal)
-        return State(
-            pipeline_state=pos,
-            obs=jnp.concatenate([pos, goal]),
-            reward=jnp.zeros(()),
-            done=jnp.zeros(()),
-            metrics={"distance": distance, "success": self._success(distance)},
-            info={"goal": goal, "rng": rng, "t": jnp.zeros((), jnp.int32)},
-        )
 
     def step(self, state: State, action: jax.Array) -> State:
         """One step: the move (x, then y, each undone into a wall), then the xy noise."""
@@ -196,6 +146,3 @@ class PointMazeEnv(Env):
         if self.reward_type == "dense":
             return -0.1 * distance
         return self._success(distance)
-
-    def _success(self, distance: jax.Array) -> jax.Array:
-        return (distance < SUCCESS_RADIUS).astype(jnp.float32)
