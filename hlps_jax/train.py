@@ -73,7 +73,14 @@ class TrainState(struct.PyTreeNode):
 
 
 def make_agent(config: TrainConfig, env) -> FlatAgent | HLPSAgent:
+    """The configured agent for ``env``; ``ValueError`` if HLPS's segments do not fit in an
+    episode (every triplet would cross an episode end and the objective would vanish)."""
     if config.agent == "hlps":
+        if config.hlps.k >= env.episode_length:
+            raise ValueError(
+                f"hlps.k {config.hlps.k} is not shorter than the episode ({env.episode_length} "
+                f"steps); allowed: hlps.k < {env.episode_length}"
+            )
         return HLPSAgent.for_env(
             config.hlps, env, batch_size=config.batch_size, random_steps=config.learning_starts
         )
@@ -283,11 +290,13 @@ class Programs:
                     agent_state, agent_carry, state, k, jnp.int32(0), deterministic=True
                 )
                 next_state = jax.vmap(env.step)(state, action)
-                agent_carry, _, _ = agent.observe(
+                agent_carry, item, _ = agent.observe(
                     agent_state, agent_carry, state, action, next_state
                 )
                 reached = jnp.maximum(reached, next_state.metrics["success"])
-                trace = agent.trace(agent_carry, next_state)
+                trace = agent.trace(agent_carry, item)
+                if trace:
+                    trace["xy"] = robot_xy(next_state)
                 return (next_state, agent_carry, ret + next_state.reward, reached), trace
 
             agent_carry = agent.init_carry(agent_state, state)
@@ -309,6 +318,12 @@ class Programs:
         """Evaluation's own key: independent of the training stream."""
         base = jax.random.fold_in(jax.random.PRNGKey(self.config.seed), EVAL_SALT)
         return jax.random.fold_in(base, env_steps)
+
+
+def robot_xy(state) -> jax.Array:
+    """The robot's true x, y ``[..., 2]`` (also for image observations, whose x, y are 0)."""
+    physics = state.pipeline_state
+    return (physics.qpos if hasattr(physics, "qpos") else physics)[..., :2]
 
 
 def _finite_or_raise(sums: dict, keys, env_steps: int, last_good: int | None) -> None:
@@ -619,6 +634,7 @@ def main(argv=None) -> int:
         if config.init_from:
             check_init_from(config)
         env = make_env(config)
+        train = make_train(config, env)
     except ValueError as err:
         sys.stderr.write(f"python -m hlps_jax.train: error: {err}\n")
         return 2
@@ -626,7 +642,6 @@ def main(argv=None) -> int:
         f"task {config.task}  agent {config.agent}  seeds {config.seeds}  envs {config.num_envs}  "
         f"updates/step {config.updates_per_step}  batch {config.batch_size}  run {run_dir}"
     )
-    train = make_train(config, env)
     try:
         train(run_dir=run_dir, progress=not args.quiet and sys.stdout.isatty())
     except TrainingDiverged as err:

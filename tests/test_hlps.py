@@ -29,6 +29,7 @@ def small_config(**kw):
         high_action_range=2.0,
         high_random_steps=0,
         high_buffer_size=400,
+        high_batch=16,
         high=SACConfig(hidden=(16, 16), reward_scale=0.1, learn_alpha=False, init_alpha=0.2),
         low=SMALL,
         **kw,
@@ -165,6 +166,77 @@ def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(rollout):
         np.testing.assert_array_equal(batch.obs[i], np.concatenate([states[-1], g]))
         np.testing.assert_array_equal(batch.next_obs[i], np.concatenate([target, g]))
     assert crossed > 0  # some windows were cut at an episode start
+
+
+def test_representation_loss_matches_a_float64_recomputation_of_its_windows(rollout):
+    """Eq. objective on triplets (s_i, s_i+1, s_i+k): each z is the posterior over the window
+    of T states ending at that state within its episode; triplets crossing an episode end
+    weigh 0. Recomputed from the raw buffer in NumPy."""
+    agent, state, low = rollout["agent"], rollout["state"], rollout["buffers"].low
+    key, b = jax.random.PRNGKey(21), 48
+    loss = float(
+        agent.representation_loss(state.encoder_params, state.gp, agent.triplets(low, key, b))
+    )
+    w = agent.config.triplet_window
+    env, start = jax.device_get(replay.sample_indices(low, key, b, window=w))
+    data = jax.tree.map(np.asarray, low.data)
+    amp, ell, noise = (float(v) for v in state.gp.positive())
+    oldest = int(low.head) - int(low.size)
+
+    def enc(x):
+        out = agent.encode(state.encoder_params, jnp.asarray(np.asarray(x), jnp.float32))
+        return np.asarray(out, np.float64)
+
+    def latent(e, cols, j):
+        """z and f at the state of local step j, over the T states ending at it within its
+        episode (state of step m joins unless an episode ended in steps m .. j-1)."""
+        done = data.done[e, cols]
+        window = [data.state[e, cols[j]]]
+        for m in range(j - 1, max(j - T, -1), -1):
+            if done[m:j].any():
+                break
+            window.insert(0, data.state[e, cols[m]])
+        x = np.stack(window).astype(np.float64)
+        f = enc(x)
+        return posterior_last(x, f, amp, ell, noise), f[-1]
+
+    terms, weights, crossed = [], [], 0
+    for i in range(b):
+        cols = (oldest + start[i] + np.arange(w)) % low.capacity
+        e = env[i]
+        done = data.done[e, cols]
+        # local index of s_i is T-1; s_i+1 = next_state of step T-1; s_i+k = next_state of w-1
+        z0, f0 = latent(e, cols, T - 1)
+        seq_next1 = np.concatenate([data.state[e, cols[:T]], data.next_state[e, cols[T - 1]][None]])
+        z1, f1 = latent_next(enc, seq_next1, done[:T], amp, ell, noise)
+        seq_nextk = np.concatenate(
+            [data.state[e, cols[w - T + 1 :]], data.next_state[e, cols[-1]][None]]
+        )
+        zk, fk = latent_next(enc, seq_nextk, done[w - T + 1 :], amp, ell, noise)
+        valid = 0.0 if done[T - 1 : w - 1].any() else 1.0
+        crossed += valid == 0.0
+        ratio = (np.linalg.norm(f0 - f1) + 1e-6) / (np.linalg.norm(f0 - fk) + 1e-6)
+        margin = np.linalg.norm(z0 - z1) - np.linalg.norm(z0 - zk)
+        terms.append(ratio * np.logaddexp(0.0, margin))
+        weights.append(valid)
+    want = np.dot(terms, weights) / max(sum(weights), 1.0)
+    assert 0 < crossed < b  # some triplets cross an episode end, most do not
+    np.testing.assert_allclose(loss, want, rtol=2e-4)
+
+
+def latent_next(enc, seq, done, amp, ell, noise):
+    """z and f at ``seq[-1]``, the next_state of the step whose state is ``seq[-2]``: the window
+    walks back over ``seq[-2], seq[-3], ...`` while no episode ended between them and it
+    (``done`` of each step but the last is a split)."""
+    window = [seq[-1], seq[-2]][:T]
+    n = len(seq) - 1  # steps; seq[m] is the state of step m
+    for m in range(n - 2, n - T, -1):
+        if m < 0 or done[m : n - 1].any():
+            break
+        window.append(seq[m])
+    x = np.stack(window[::-1]).astype(np.float64)
+    f = enc(x)
+    return posterior_last(x, f, amp, ell, noise), f[-1]
 
 
 def test_rollout_latents_are_the_kalman_filter_of_each_episode(rollout):
@@ -315,6 +387,8 @@ def test_config_rejects_windows_longer_than_the_warm_up():
         tiny_config(learning_starts=10).validate()
     with pytest.raises(ValueError, match="hlps.k must be >= 1"):
         with_overrides(tiny_config(), {"hlps": {"k": 0}}).validate()
+    with pytest.raises(ValueError, match="hlps.k 60 is not shorter than the episode .50 steps"):
+        train.Programs(with_overrides(tiny_config(learning_starts=400), {"hlps": {"k": 60}}))
 
 
 def test_init_from_transfers_encoder_gp_and_low_level_only(hlps_run):

@@ -244,7 +244,8 @@ def test_make_train_end_to_end_runs_hlps_on_ant_push(tmp_path):
         rows = list(csv.DictReader(f))
     assert [(r["env_steps"], r["seed"]) for r in rows] == [("16", "0"), ("16", "1")]
     for r in rows:
-        # updates from env step 8 (training steps 4..7), 2 per step; high level at 9, 12, 15
+        # updates from env step 8 (training steps 4..7), 2 per step; the high level once 4
+        # segments are stored (step 5) and one per k = 3 env steps: at env steps 12 and 15
         assert float(r["updates"]) == 2 * 4
         for key in ("low_critic_loss", "high_critic_loss", "repr_loss", "gp_noise"):
             assert np.isfinite(float(r[key])), (key, r)

@@ -11,7 +11,8 @@ per-env ``carry`` between env steps, and its replay ``buffer``:
   what the step writes to the buffer, ``info`` per-env rollout values the trainer sums.
 - ``init_buffer(item, capacity) → buffer``, ``store(buffer, item) → buffer``.
 - ``update(state, buffer, key, num_updates, env_steps) → (state, metrics)``.
-- ``trace(carry, next_state) → dict``: per-step values evaluation keeps (HLPS: latents).
+- ``trace(carry, item) → dict``: per-step values evaluation keeps (HLPS: latents); the
+  trainer adds the robot's ``xy``.
 - ``LOG_COLUMNS``, ``METRIC_COUNTS`` and ``ROLLOUT_MEANS`` name what ``metrics.csv`` reports.
 """
 

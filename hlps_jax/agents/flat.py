@@ -65,7 +65,7 @@ class FlatAgent:
         )
         return carry, item, {}
 
-    def trace(self, carry, next_state) -> dict:
+    def trace(self, carry, item) -> dict:
         return {}
 
     # Class constants (not fields) naming what metrics.csv reports; see hlps_jax.agents.

@@ -65,7 +65,7 @@ class HLPSConfig:
     ``abs_range``). ``subgoal_range``: clip of the absolute subgoal (200). Encoder: ``(100,)``
     hidden, lr 1e-4, batch 100 triplets (official). GP: lr 1e-5; initial γ² = 1, ℓ = 10,
     σ² = 0.1, chosen for raw Ant state distances (consecutive states ≈ 5 apart, so ℓ = 10 gives
-    correlations ≈ 0.8 between neighbours and ≈ 0.1 at distance 30; the official ℓ = e^0.001 ≈ 1
+    correlations ≈ 0.8 between neighbours and ≈ 0.1 at distance 22; the official ℓ = e^0.001 ≈ 1
     gives ≈ 0.002 and smooths nothing); the logs stay within ``gp_log_span`` of their initial
     values (the official code clamps them too). ``high_batch`` 128, ``high_random_steps``
     150 000 (official: 300 episodes), ``high_buffer_size`` 10⁵ segment transitions per seed
@@ -74,9 +74,11 @@ class HLPSConfig:
     Kalman latents stored at collection time, as the official code). ``terminal_on_success``:
     the high-level reward sums env rewards until the first success in the segment and the
     transition does not bootstrap past it (official code); False: plain sum, always
-    bootstrap. ``high``/``low``: the two SAC learners (lr 2e-4, τ 0.005, γ 0.99, 3×256,
-    reward scaling 0.1 both; the high level's α fixed at 0.2 as in the official code, the
-    low level's learned).
+    bootstrap. ``high``/``low``: the two SAC learners (lr 2e-4, τ 0.005, γ 0.99, 3×256; the
+    high level's α fixed at 0.2 as in the official code, the low level's learned). The
+    paper's "reward scaling 0.1 for both levels": the low level's SAC scales its intrinsic
+    reward by 0.1 (official ``low_reward_coeff``); the high level's env reward already is
+    −0.1·distance (the official env's scaling), so its SAC adds none.
     """
 
     k: int = 50
@@ -98,7 +100,7 @@ class HLPSConfig:
     high_buffer_size: int = 100_000
     relabel_latents: bool = True
     terminal_on_success: bool = True
-    high: SACConfig = SACConfig(reward_scale=0.1, learn_alpha=False, init_alpha=0.2)
+    high: SACConfig = SACConfig(learn_alpha=False, init_alpha=0.2)
     low: SACConfig = SACConfig(reward_scale=0.1)
 
     def validate(self) -> None:
@@ -413,9 +415,11 @@ class HLPSAgent:
         }
         return carry, (low_item, high_item, jnp.all(seg_end)), info
 
-    def trace(self, carry: HLPSCarry, next_state) -> dict:
-        """Per-step values the evaluation saves for the latent-space figure."""
-        return {"z": carry.kalman.z_mean, "subgoal": carry.subgoal, "xy": next_state.obs[..., :2]}
+    def trace(self, carry: HLPSCarry, item) -> dict:
+        """Per-step values the evaluation saves for the latent-space figure: the online latent
+        of the state reached (before any episode restart) and the subgoal in force."""
+        low_item = item[0]
+        return {"z": low_item.z_next, "subgoal": low_item.subgoal}
 
     # --- buffers -------------------------------------------------------------------------
     def init_buffer(self, item, capacity: int) -> HLPSBuffers:
@@ -531,8 +535,10 @@ class HLPSAgent:
         )
         metrics = jax.tree.map(jnp.mean, m_low)
 
-        # High level: one SAC update per k env steps, once a segment is stored.
-        n_high = jnp.where(buffers.high.size > 0, due(env_steps, n, cfg.k), 0)
+        # High level: one SAC update per k env steps, once a batch's worth of segments is
+        # stored (the official code waits for more than its batch of 128).
+        stored = buffers.high.size * n
+        n_high = jnp.where(stored >= cfg.high_batch, due(env_steps, n, cfg.k), 0)
         zeros = {f"high_{k}": jnp.zeros(()) for k in ("critic_loss", "actor_loss", "alpha", "q")}
 
         def high_step(i, carry):
