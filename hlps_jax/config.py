@@ -223,9 +223,11 @@ PRESETS: dict[str, dict] = {
     # The point mass in the U-maze (100-step episodes, 24 steps on the shortest eval path):
     # the cheap learning check of HLPS (`make check-learning`). Segments of k = 10 steps,
     # a GP step every 20, smaller networks, a kernel lengthscale for 2-d positions, and a
-    # learned high-level α: with 10-step segments the high level's rewards are 5× smaller
-    # than the Ant's, and the official fixed α = 0.2 made its entropy bonus outweigh them
-    # (measured: eval-goal success 0 at 100k steps with it, 0.2 at 120k without).
+    # high level that stays exploratory: its SAC scales the (already −0.1·distance) reward
+    # by another 0.1 and learns α. Measured on this CPU (results/learning/): with the plain
+    # env reward the high level heads straight for the goal and stays at the U's wall
+    # (best eval-goal success 0.30 with the fixed α = 0.2, 0.00 with a learned α, in
+    # 250k steps); with the 0.1 and a learned α it finds the detour (0.95).
     "pointmaze": {
         "num_envs": 8,
         "learning_starts": 2_000,
@@ -240,7 +242,7 @@ PRESETS: dict[str, dict] = {
             "high_action_range": 5.0,
             "gp_lengthscale": 2.0,
             "low": {"hidden": (128, 128)},
-            "high": {"hidden": (128, 128), "learn_alpha": True},
+            "high": {"hidden": (128, 128), "learn_alpha": True, "reward_scale": 0.1},
         },
     },
     # FourRooms: 1000-step episodes come from the task itself (envs.tasks). The official
