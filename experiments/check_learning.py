@@ -49,10 +49,16 @@ def main(argv=None) -> int:
         for p in parents:
             node = node.setdefault(p, {})
         node[leaf] = value
-        config = with_overrides(config, tree)
+        try:
+            config = with_overrides(config, tree)
+        except (AttributeError, TypeError) as err:
+            parser.error(f"--set {item}: no such config field ({err})")
     if args.steps is not None:
         config = with_overrides(config, {"steps": args.steps})
-    config.validate()
+    try:
+        config.validate()
+    except (ValueError, TypeError) as err:
+        parser.error(str(err))
     if args.set:
         print("overrides: " + ", ".join(args.set))
     print(

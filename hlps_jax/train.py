@@ -647,6 +647,9 @@ def main(argv=None) -> int:
     except TrainingDiverged as err:
         sys.stderr.write(f"training stopped: {err}\n")
         return 1
+    except ValueError as err:  # e.g. --init-from a run whose networks do not fit
+        sys.stderr.write(f"python -m hlps_jax.train: error: {err}\n")
+        return 2
     print(f"done: {run_dir / 'metrics.csv'}")
     return 0
 
