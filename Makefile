@@ -13,10 +13,11 @@ NOISE  ?=
 REWARD ?=
 IMAGE  ?=
 EVAL   ?=
+EXP    ?= ablation
 ARGS   ?=
 
 .PHONY: install test bench bench-gp bench-env bench-train bench-hlps check-walls check-learning \
-	train eval lint clean
+	train eval paper figures lint clean
 
 install: $(STAMP)
 
@@ -27,7 +28,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 tests
 
 bench: bench-gp bench-env bench-train bench-hlps
 
@@ -61,6 +62,15 @@ train: $(STAMP)
 	  $(if $(RUN),--run $(RUN)) $(if $(NOISE),--env.xy-noise $(NOISE)) \
 	  $(if $(REWARD),--env.reward $(REWARD)) $(if $(IMAGE),--env.image $(IMAGE)) \
 	  $(if $(EVAL),--eval-every $(EVAL)) $(ARGS)
+
+# make paper EXP=table3 ARGS="--steps 5000000 --seeds 10" (the paper's protocol; see
+# experiments/paper.py for table1 table3 noise window ablation transfer latents), then
+# make figures: every PNG and table from results/*/runs.csv, no training.
+paper: $(STAMP)
+	$(PY) -m experiments.paper $(EXP) $(ARGS)
+
+figures: $(STAMP)
+	$(PY) -m experiments.figures
 
 lint: $(STAMP)
 	$(PY) -m ruff check hlps_jax envs experiments tests

@@ -19,11 +19,14 @@ import sys
 import types
 import typing
 
-from hlps_jax.agents.hlps import HLPSConfig
+from hlps_jax.agents.hlps import METHODS, HLPSConfig
 from hlps_jax.sac import SACConfig
 from hlps_jax.td3 import TD3Config
 
-AGENTS = ("hlps", "sac", "td3")
+# Hierarchical methods (HLPS, its ablations and the HRL baselines: one agent, see METHODS)
+# and the flat learners.
+HIERARCHICAL = tuple(METHODS)
+AGENTS = (*HIERARCHICAL, "sac", "td3")
 
 
 NO_IMAGE_TASKS = ("point", "pointmaze")  # point masses: no top-down view
@@ -147,13 +150,22 @@ class TrainConfig:
         if "/" in self.run_name or self.run_name in (".", ".."):
             raise ValueError(f"run {self.run_name!r}: allowed a plain directory name")
         self.learner_config.validate()
-        if self.agent == "hlps":
+        if self.agent in HIERARCHICAL:
             self._validate_hlps()
         elif self.init_from:
-            raise ValueError(f"init_from is for the hlps agent, not {self.agent!r}")
+            raise ValueError(
+                f"init_from is for the hierarchical agents ({', '.join(HIERARCHICAL)}), "
+                f"not {self.agent!r}"
+            )
 
     def _validate_hlps(self) -> None:
         h, n = self.hlps, self.num_envs
+        if h.subgoal_space == "xy" and self.env.image:
+            raise ValueError(
+                f"agent {self.agent!r} uses x, y subgoals, but env.image zeroes x, y in the "
+                "observation; allowed: env.image false, or a learned subgoal space "
+                "(hlps, hlps_a, hlps_b, lesson, hess)"
+            )
         span = h.triplet_window + 1
         if self.capacity_per_env < span:
             raise ValueError(
@@ -173,7 +185,9 @@ class TrainConfig:
 
     @property
     def learner_config(self):
-        return {"sac": self.sac, "td3": self.td3, "hlps": self.hlps}[self.agent]
+        if self.agent in HIERARCHICAL:
+            return self.hlps
+        return {"sac": self.sac, "td3": self.td3}[self.agent]
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -261,8 +275,10 @@ for _task in ("antmaze", "antmaze_large", "antpush", "antfall"):
 
 # Per-agent presets, applied after the defaults and before the task preset.
 AGENT_PRESETS: dict[str, dict] = {
-    # The official code's low-level (and SAC) batch is 128; the paper is silent.
-    "hlps": {"batch_size": 128},
+    # The official code's low-level (and SAC) batch is 128; the paper is silent. Every
+    # hierarchical method shares it and sets its own subgoal space/objective (METHODS).
+    name: {"batch_size": 128, "hlps": dict(overrides)}
+    for name, overrides in METHODS.items()
 }
 
 

@@ -3,6 +3,7 @@
 - :func:`hlps_loss`: the HLPS objective (paper §3.3, Eq. objective),
   ``L = Δf¹/Δfᵏ · log(1 + exp(Δz¹ − Δzᵏ))``, averaged over the batch.
 - :func:`lesson_loss`: LESSON's slowness objective (Li et al., 2021), for the baselines.
+- :func:`adjacency_loss`: HRAC's contrastive adjacency objective (Zhang et al., 2020).
 
 Every input is ``[..., d]`` (usually ``[B, d]``) with identical shapes; the loss is the mean
 over all leading dimensions.
@@ -62,7 +63,43 @@ def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6, weights=None)
     return jnp.sum(weights * per_sample) / jnp.maximum(jnp.sum(weights), 1.0)
 
 
-def lesson_loss(phi_t, phi_t1, phi_tk, margin: float = 1.0) -> jax.Array:
+def _weighted_mean(per_sample, weights):
+    if weights is None:
+        return jnp.mean(per_sample)
+    weights = jnp.broadcast_to(jnp.asarray(weights, per_sample.dtype), per_sample.shape)
+    return jnp.sum(weights * per_sample) / jnp.maximum(jnp.sum(weights), 1.0)
+
+
+def lesson_terms(phi_t, phi_t1, phi_tk, margin: float = 1.0) -> jax.Array:
+    """Per-sample LESSON slowness terms ``[...]`` (see :func:`lesson_loss`)."""
+    phi_t, phi_t1, phi_tk = _check_same_shape(phi_t=phi_t, phi_t1=phi_t1, phi_tk=phi_tk)
+    near = jnp.mean(jnp.square(phi_t - phi_t1), axis=-1)
+    far = jnp.mean(jnp.square(phi_t - phi_tk), axis=-1)
+    return near + jnp.maximum(0.0, margin - far)
+
+
+def adjacency_loss(psi_a, psi_b, adjacent, margins=(1.0, 1.2), weights=None) -> jax.Array:
+    """HRAC's contrastive adjacency loss (Zhang et al., 2020), a batch mean of
+
+    ``l·max(0, d − m₊) + (1 − l)·max(0, m₋ − d)``, ``d = ‖ψ_a − ψ_b‖``,
+
+    pulling k-step-adjacent cells (``l = 1``) within m₊ = 1.0 and pushing the others beyond
+    m₋ = 1.2 in ψ space.
+
+    Args:
+      psi_a, psi_b: embeddings ``[..., e]`` of the two cells of each pair.
+      adjacent: labels ``[...]`` in {0, 1}.
+      margins: (m₊, m₋).
+      weights: optional sample weights ``[...]``.
+    """
+    psi_a, psi_b = _check_same_shape(psi_a=psi_a, psi_b=psi_b)
+    d = safe_norm(psi_a - psi_b)
+    label = jnp.asarray(adjacent, d.dtype)
+    per = label * jnp.maximum(0.0, d - margins[0]) + (1 - label) * jnp.maximum(0.0, margins[1] - d)
+    return _weighted_mean(per, weights)
+
+
+def lesson_loss(phi_t, phi_t1, phi_tk, margin: float = 1.0, weights=None) -> jax.Array:
     """LESSON's slowness objective, as the official code computes it:
 
     ``mean_b[ mean_d(φ_t − φ_{t+1})² + max(0, margin − mean_d(φ_t − φ_{t+k})²) ]``
@@ -73,11 +110,9 @@ def lesson_loss(phi_t, phi_t1, phi_tk, margin: float = 1.0) -> jax.Array:
     Args:
       phi_t, phi_t1, phi_tk: representations ``[..., d]`` of s_t, s_{t+1}, s_{t+k}.
       margin: hinge margin on the k-step squared distance.
+      weights: optional ``[...]`` sample weights, as in :func:`hlps_loss`.
 
     Returns:
       Scalar loss.
     """
-    phi_t, phi_t1, phi_tk = _check_same_shape(phi_t=phi_t, phi_t1=phi_t1, phi_tk=phi_tk)
-    near = jnp.mean(jnp.square(phi_t - phi_t1), axis=-1)
-    far = jnp.mean(jnp.square(phi_t - phi_tk), axis=-1)
-    return jnp.mean(near + jnp.maximum(0.0, margin - far))
+    return _weighted_mean(lesson_terms(phi_t, phi_t1, phi_tk, margin), weights)

@@ -139,8 +139,13 @@ def act(state: SACState, obs: jax.Array, key: jax.Array, deterministic: bool = F
     return action
 
 
-def update(state: SACState, batch: Transition, key: jax.Array) -> tuple[SACState, dict]:
+def update(
+    state: SACState, batch: Transition, key: jax.Array, actor_penalty=None
+) -> tuple[SACState, dict]:
     """One SAC gradient step on ``batch`` (leaves ``[B, ...]``).
+
+    ``actor_penalty(obs [B, O], action [B, A]) → scalar``, if given, is added to the actor's
+    loss at the reparameterised actions (HRAC's adjacency constraint on the high level).
 
     Returns the new state and scalar metrics: ``critic_loss``, ``actor_loss``, ``alpha_loss``,
     ``alpha``, ``entropy`` (−mean log π), ``q`` (mean Q of the batch actions).
@@ -174,7 +179,10 @@ def update(state: SACState, batch: Transition, key: jax.Array) -> tuple[SACState
         mean, log_std = actor.apply(params, batch.obs)
         action, log_prob = networks.tanh_gaussian_sample(mean, log_std, k_pi, low, high)
         q_pi = jnp.min(critic.apply(critic_params, batch.obs, action), axis=0)
-        return jnp.mean(alpha * log_prob - q_pi), log_prob
+        loss = jnp.mean(alpha * log_prob - q_pi)
+        if actor_penalty is not None:
+            loss = loss + actor_penalty(batch.obs, action)
+        return loss, log_prob
 
     (actor_loss, log_prob), grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
         state.actor_params

@@ -44,7 +44,7 @@ from flax import struct
 
 from hlps_jax.agents import FlatAgent, HLPSAgent
 from hlps_jax.checkpoint import Checkpointer
-from hlps_jax.config import TrainConfig, changed_fields, parse_args
+from hlps_jax.config import HIERARCHICAL, TrainConfig, changed_fields, parse_args
 from hlps_jax.control import branch
 
 EVAL_SALT = 0x0E7A1
@@ -75,7 +75,7 @@ class TrainState(struct.PyTreeNode):
 def make_agent(config: TrainConfig, env) -> FlatAgent | HLPSAgent:
     """The configured agent for ``env``; ``ValueError`` if HLPS's segments do not fit in an
     episode (every triplet would cross an episode end and the objective would vanish)."""
-    if config.agent == "hlps":
+    if config.agent in HIERARCHICAL:
         if config.hlps.k >= env.episode_length:
             raise ValueError(
                 f"hlps.k {config.hlps.k} is not shorter than the episode ({env.episode_length} "
@@ -502,8 +502,11 @@ def check_init_from(config: TrainConfig):
         )
     with open(source / "config.json") as f:
         src_cfg = TrainConfig.from_dict(json.load(f))
-    if src_cfg.agent != "hlps":
-        raise ValueError(f"init_from {config.init_from!r} is a {src_cfg.agent} run; allowed: hlps")
+    if src_cfg.agent not in HIERARCHICAL:
+        raise ValueError(
+            f"init_from {config.init_from!r} is a {src_cfg.agent} run; allowed: a run of "
+            f"{', '.join(HIERARCHICAL)}"
+        )
     ckpt = Checkpointer(source / "checkpoints")
     step = ckpt.latest_step()
     if step is None:

@@ -154,7 +154,10 @@ def test_changed_fields_lists_dotted_names_in_field_order():
     "argv, allowed",
     [
         ("--task nope", "allowed: antmaze, antpush, point"),
-        ("--agent ppo", "allowed: hlps, sac, td3"),
+        (
+            "--agent ppo",
+            "allowed: hlps, hlps_a, hlps_b, lesson, hess, oracle, hiro, hrac, sac, td3",
+        ),
         ("--steps 0", ">= 1"),
         ("--steps=-5", ">= 1"),
         ("--seeds 0", ">= 1"),

@@ -173,7 +173,11 @@ def _cli(*args, cwd):
     "args, message",
     [
         (["--task", "antmase"], "unknown task 'antmase'; allowed: antmaze"),
-        (["--agent", "ppo"], "unknown agent 'ppo'; allowed: hlps, sac, td3"),
+        (
+            ["--agent", "ppo"],
+            "unknown agent 'ppo'; allowed: hlps, hlps_a, hlps_b, lesson, hess, oracle, hiro, "
+            "hrac, sac, td3",
+        ),
         (["--steps", "0"], "steps must be >= 1, got 0"),
         (["--seeds", "-2"], "seeds must be >= 1, got -2"),
         (["--batch-size", "512", "--buffer-size", "256"], "batch_size 512 is larger than"),

@@ -48,11 +48,22 @@ from flax import struct
 from hlps_jax import kalman, networks, replay, sac
 from hlps_jax.control import branch, repeat
 from hlps_jax.gp import GPParams, batch_posterior, safe_norm
-from hlps_jax.objective import hlps_loss
+from hlps_jax.objective import adjacency_loss, hlps_loss, lesson_terms
 from hlps_jax.sac import SACConfig
 from hlps_jax.types import Transition
 
 FAR = 1.0e4  # masked window states are moved this far apart: their kernel entries are exactly 0
+
+
+CHOICES = types.MappingProxyType(
+    {
+        "subgoal_space": ("latent", "xy"),
+        "representation": ("gp", "deterministic"),
+        "objective": ("hlps", "triplet"),
+        "correction": ("none", "hiro"),
+        "exploration": ("none", "hess"),
+    }
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +90,19 @@ class HLPSConfig:
     paper's "reward scaling 0.1 for both levels": the low level's SAC scales its intrinsic
     reward by 0.1 (official ``low_reward_coeff``); the high level's env reward already is
     −0.1·distance (the official env's scaling), so its SAC adds none.
+
+    The baselines and ablations (:data:`METHODS`, docs/methods.md) are settings of the same
+    agent: ``subgoal_space`` "latent" (learned φ) or "xy" (the true torso x, y: Oracle, HIRO,
+    HRAC); ``representation`` "gp" (encoder + latent GP layer) or "deterministic" (encoder
+    output as the latent: LESSON, HESS, HLPS-A); ``objective`` "hlps" (Eq. objective) or
+    "triplet" (LESSON's slowness hinge, margin ``triplet_margin``); ``correction`` "hiro"
+    (HIRO's off-policy relabelling among ``correction_candidates``); ``adjacency_coeff`` > 0
+    (HRAC's adjacency network ψ, ``adjacency_*``: its hidden layers, output size, lr, pair
+    batch, and the ``adjacency_cells``² grid of rounded x, y cells from ``adjacency_origin``);
+    ``exploration`` "hess" (HESS's active subgoals, ``hess_*``: latent cell side, hash-table
+    size, candidate states, search radius, outward push, potential weight, the env steps at
+    which exploration and the potential start, the φ_old refresh period, and the stability
+    weights before/after ``hess_stability_switch``).
     """
 
     k: int = 50
@@ -102,15 +126,70 @@ class HLPSConfig:
     terminal_on_success: bool = True
     high: SACConfig = SACConfig(learn_alpha=False, init_alpha=0.2)
     low: SACConfig = SACConfig(reward_scale=0.1)
+    # --- what distinguishes the baselines and ablations (see METHODS) --------------------
+    subgoal_space: str = "latent"
+    representation: str = "gp"
+    objective: str = "hlps"
+    triplet_margin: float = 1.0
+    correction: str = "none"
+    correction_candidates: int = 10
+    adjacency_coeff: float = 0.0
+    adjacency_hidden: tuple[int, ...] = (128, 128, 128)
+    adjacency_dim: int = 32
+    adjacency_lr: float = 2e-4
+    adjacency_batch: int = 64
+    adjacency_cells: int = 48
+    adjacency_origin: float = -12.0
+    exploration: str = "none"
+    hess_cell: float = 3.0
+    hess_table: int = 4096
+    hess_candidates: int = 256
+    hess_radius: float = 20.0
+    hess_push: float = 5.0
+    hess_potential_coeff: float = 10.0
+    hess_explore_start: int = 50_000
+    hess_potential_start: int = 200_000
+    hess_refresh_every: int = 50_000
+    hess_stability: tuple[float, float] = (0.001, 0.1)
+    hess_stability_switch: int = 250_000
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first invalid field and what is allowed."""
-        for name in ("k", "gp_every", "window", "latent_dim", "encoder_batch", "high_batch"):
+        for name, allowed in CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"hlps.{name} {getattr(self, name)!r} is not one of: {', '.join(allowed)}"
+                )
+        if self.subgoal_space == "xy" and self.latent_dim != 2:
+            raise ValueError(
+                f"hlps.subgoal_space 'xy' needs hlps.latent_dim 2, got {self.latent_dim}"
+            )
+        if not self.adjacency_coeff >= 0:
+            raise ValueError(f"hlps.adjacency_coeff must be >= 0, got {self.adjacency_coeff}")
+        for name in (
+            "k",
+            "gp_every",
+            "window",
+            "latent_dim",
+            "encoder_batch",
+            "high_batch",
+            "correction_candidates",
+            "adjacency_dim",
+            "adjacency_batch",
+            "adjacency_cells",
+            "hess_table",
+            "hess_candidates",
+            "hess_refresh_every",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"hlps.{name} must be >= 1, got {getattr(self, name)}")
         for name in (
             "high_action_range",
             "subgoal_range",
+            "triplet_margin",
+            "adjacency_lr",
+            "hess_cell",
+            "hess_radius",
             "encoder_lr",
             "gp_lr",
             "gp_amplitude",
@@ -131,13 +210,91 @@ class HLPSConfig:
         self.low.validate()
 
     @property
+    def uses_gp(self) -> bool:
+        """Latents from the latent GP layer (else the encoder output, or the true x, y)."""
+        return self.subgoal_space == "latent" and self.representation == "gp"
+
+    @property
+    def learns_encoder(self) -> bool:
+        return self.subgoal_space == "latent"
+
+    @property
     def triplet_window(self) -> int:
         """Stored steps one encoder sample spans: T − 1 before s_i, then s_i … s_{i+k}."""
         return self.window + self.k - 1
 
 
+# The baselines and ablations of the paper as overrides of HLPSConfig, one framework for all
+# (``--agent NAME``): a method differs only in its subgoal space, representation, objective,
+# high-level correction/constraint and exploration rule. Both levels are SAC for every method
+# (the originals use DDPG/TD3 at some levels); docs/methods.md says what each keeps and drops.
+METHODS = types.MappingProxyType(
+    {
+        "hlps": {},
+        # Ablations (paper Fig. ablation): A = deterministic φ + LESSON's contrastive objective
+        # inside HLPS's agent; B = the probabilistic (GP) φ trained with that objective.
+        "hlps_a": {"representation": "deterministic", "objective": "triplet"},
+        "hlps_b": {"objective": "triplet"},
+        # LESSON: deterministic φ, slowness objective, low-level rewards from the φ stored at
+        # collection time (its code does not recompute them).
+        "lesson": {
+            "representation": "deterministic",
+            "objective": "triplet",
+            "relabel_latents": False,
+        },
+        # HESS: LESSON + stability regulariser + novelty/potential active exploration.
+        "hess": {
+            "representation": "deterministic",
+            "objective": "triplet",
+            "relabel_latents": False,
+            "exploration": "hess",
+        },
+        # Oracle: the true x, y as the subgoal space, nothing learned about it.
+        "oracle": {"subgoal_space": "xy"},
+        # HIRO (x, y subgoals, k 10, ±10) with its off-policy correction; HRAC adds the
+        # adjacency network and its constraint on the high level (λ 20).
+        "hiro": {"subgoal_space": "xy", "k": 10, "high_action_range": 10.0, "correction": "hiro"},
+        "hrac": {
+            "subgoal_space": "xy",
+            "k": 10,
+            "high_action_range": 10.0,
+            "correction": "hiro",
+            "adjacency_coeff": 20.0,
+        },
+    }
+)
+
+
+def method_config(name: str, base: HLPSConfig | None = None) -> HLPSConfig:
+    """``base`` (default: the paper's HLPS) with the overrides of method ``name``."""
+    if name not in METHODS:
+        raise ValueError(f"unknown hierarchical method {name!r}; allowed: {', '.join(METHODS)}")
+    return dataclasses.replace(base or HLPSConfig(), **METHODS[name])
+
+
+class AdjacencyState(struct.PyTreeNode):
+    """HRAC's adjacency network ψ and the k-step adjacency of the rounded x, y cells seen."""
+
+    params: dict
+    opt: optax.OptState
+    adjacent: jax.Array  # [C·C, C·C] uint8: cells reached from one another within k steps
+    visited: jax.Array  # [C·C] float32: 1 for cells seen
+
+
+class ExploreState(struct.PyTreeNode):
+    """HESS's active exploration: hashed latent-cell visit counts and potentials, candidate
+    states for subgoals, and the stale φ used for counting and the stability term."""
+
+    counts: jax.Array  # [H] visits per hashed latent cell (φ_old)
+    potential_sum: jax.Array  # [H] Σ ‖g − z(s_{t+k})‖ over subgoals in the cell
+    potential_n: jax.Array  # [H]
+    candidates: jax.Array  # [M, S] buffer states, refreshed every update
+    encoder_old: dict  # φ_old, refreshed every hess_refresh_every env steps
+
+
 class HLPSState(struct.PyTreeNode):
-    """Learnable state: both SAC learners, the encoder and the GP hyper-parameters."""
+    """Learnable state: both SAC learners, the encoder and the GP hyper-parameters (plus the
+    baselines' pieces: ``adjacency`` for HRAC, ``explore`` for HESS, else ``None``)."""
 
     high: sac.SACState
     low: sac.SACState
@@ -146,6 +303,8 @@ class HLPSState(struct.PyTreeNode):
     gp: GPParams
     gp_opt: optax.OptState
     gp_steps: jax.Array  # int32 []: GP hyper-parameter updates done
+    adjacency: AdjacencyState | None = None
+    explore: ExploreState | None = None
 
 
 class HLPSCarry(struct.PyTreeNode):
@@ -159,6 +318,11 @@ class HLPSCarry(struct.PyTreeNode):
     high_obs: jax.Array  # [N, O] observation at the segment's start
     seg_reward: jax.Array  # [N] env reward summed over the segment so far
     seg_success: jax.Array  # [N] 1 once the segment has reached the goal
+    steps_done: jax.Array  # [N] int32: low-level items written so far (buffer write count)
+    seg_start: jax.Array  # [N] int32: write count of the segment's first step
+    episode_success: jax.Array  # [N] 1 once the episode has reached the goal
+    success_rate: jax.Array  # [N] running mean of episode success (HESS's exploration odds)
+    explored: jax.Array  # [N] 1 if the subgoal in force came from HESS's active exploration
 
 
 @struct.dataclass
@@ -172,11 +336,29 @@ class LowItem:
     done: jax.Array  # [] episode ended after this step
     discount: jax.Array  # [] 1 − terminal
     z_next: jax.Array  # [d] the Kalman latent of s_{t+1} at collection time
+    seg_end: jax.Array  # [] 1 where a segment ended with this step
+
+
+@struct.dataclass
+class HighItem:
+    """One segment's high-level transition, and where its steps lie in the low buffer (for
+    HIRO's relabelling): ``seg_start`` write count of its first step, ``seg_len`` steps."""
+
+    obs: jax.Array  # [O] s_t ‖ G at the segment's start
+    action: jax.Array  # [d] relative subgoal
+    reward: jax.Array  # []
+    next_obs: jax.Array  # [O]
+    discount: jax.Array  # []
+    seg_start: jax.Array  # [] int32
+    seg_len: jax.Array  # [] int32
+
+    def transition(self) -> Transition:
+        return Transition(self.obs, self.action, self.reward, self.next_obs, self.discount)
 
 
 class HLPSBuffers(struct.PyTreeNode):
     low: replay.ReplayState  # LowItem per env step, [N, L]
-    high: replay.ReplayState  # Transition per segment, [N, L_high]
+    high: replay.ReplayState  # HighItem per segment, [N, L_high]
 
 
 def _reverse_cumprod(x: jax.Array) -> jax.Array:
@@ -223,6 +405,38 @@ class HLPSAgent:
         """Encoder outputs ``f(s)``: ``[..., S] → [..., d]``."""
         return self.encoder.apply(params, states)
 
+    def latent(self, params, states: jax.Array) -> jax.Array:
+        """The deterministic latent ``[..., S] → [..., d]``: the true x, y for the ``xy``
+        subgoal space, else the encoder output (the GP methods' latents are
+        :meth:`window_latent` and the Kalman filter)."""
+        if self.config.subgoal_space == "xy":
+            return states[..., :2]
+        return self.encode(params, states)
+
+    @property
+    def adjacency_net(self) -> networks.MLP:
+        """HRAC's ψ: ``x, y [..., 2] → [..., adjacency_dim]``."""
+        return networks.MLP(self.config.adjacency_hidden, self.config.adjacency_dim)
+
+    def cell_of(self, xy: jax.Array) -> jax.Array:
+        """HRAC's cell of ``x, y [..., 2]``: the rounded position, as a flat index into the
+        ``C × C`` grid starting at ``adjacency_origin`` (positions outside are clamped)."""
+        c, o = self.config.adjacency_cells, self.config.adjacency_origin
+        ij = jnp.clip(jnp.round(xy - o).astype(jnp.int32), 0, c - 1)
+        return ij[..., 0] * c + ij[..., 1]
+
+    def cell_centre(self, index: jax.Array) -> jax.Array:
+        c, o = self.config.adjacency_cells, self.config.adjacency_origin
+        return jnp.stack([index // c, index % c], -1).astype(jnp.float32) + o
+
+    def latent_cell(self, z: jax.Array) -> jax.Array:
+        """HESS's hashed grid cell (side ``hess_cell``) of latents ``z [..., d]`` →
+        int32 ``[...]`` in ``[0, hess_table)``."""
+        primes = jnp.array([73856093, 19349663, 83492791, 2654435761], jnp.uint32)
+        ij = jnp.floor(z / self.config.hess_cell).astype(jnp.int32).astype(jnp.uint32)
+        h = jnp.sum(ij * primes[: z.shape[-1]], axis=-1, dtype=jnp.uint32)
+        return (h % jnp.uint32(self.config.hess_table)).astype(jnp.int32)
+
     def state_of(self, obs: jax.Array) -> jax.Array:
         """The state part of an observation ``[..., S + goal_dim] → [..., S]``."""
         return obs[..., : self.state_size]
@@ -252,6 +466,25 @@ class HLPSAgent:
         enc = self.encoder.init(k_enc, jnp.zeros((1, self.state_size), jnp.float32))
         gp = GPParams.create(cfg.gp_amplitude, cfg.gp_lengthscale, cfg.gp_noise)
         enc_tx, gp_tx = self._optimizers()
+        adjacency = explore = None
+        if cfg.adjacency_coeff > 0:
+            params = self.adjacency_net.init(jax.random.fold_in(key, 1), jnp.zeros((1, 2)))
+            cells = cfg.adjacency_cells**2
+            adjacency = AdjacencyState(
+                params=params,
+                opt=optax.adam(cfg.adjacency_lr).init(params),
+                adjacent=jnp.zeros((cells, cells), jnp.uint8),
+                visited=jnp.zeros(cells, jnp.float32),
+            )
+        if cfg.exploration == "hess":
+            table = jnp.zeros(cfg.hess_table, jnp.float32)
+            explore = ExploreState(
+                counts=table,
+                potential_sum=table,
+                potential_n=table,
+                candidates=jnp.zeros((cfg.hess_candidates, self.state_size), jnp.float32),
+                encoder_old=enc,
+            )
         return HLPSState(
             high=high,
             low=low,
@@ -260,12 +493,22 @@ class HLPSAgent:
             gp=gp,
             gp_opt=gp_tx.init(gp),
             gp_steps=jnp.zeros((), jnp.int32),
+            adjacency=adjacency,
+            explore=explore,
         )
 
     # --- latents -------------------------------------------------------------------------
+    @staticmethod
+    def _point_belief(z: jax.Array) -> kalman.KalmanState:
+        zeros = jnp.zeros(z.shape[:-1] + (2, 2), z.dtype)
+        return kalman.KalmanState(mean=jnp.stack([z, jnp.zeros_like(z)], -2), cov=zeros)
+
     def kalman_start(self, state: HLPSState, s0: jax.Array) -> kalman.KalmanState:
         """The belief after an episode's first state ``s0 [N, S]``: the prior P∞ conditioned on
-        ``f(s0)`` (= the batch posterior of that single state)."""
+        ``f(s0)`` (= the batch posterior of that single state). Without the GP layer the belief
+        is the deterministic latent itself."""
+        if not self.config.uses_gp:
+            return self._point_belief(self.latent(state.encoder_params, s0))
         amp, ell, noise = state.gp.positive()
         prior = kalman.init(self.config.latent_dim, amp, ell, s0.shape[:-1])
         f0 = self.encode(state.encoder_params, s0)
@@ -273,6 +516,8 @@ class HLPSAgent:
 
     def kalman_step(self, state: HLPSState, belief, s_prev, s_new) -> kalman.KalmanState:
         """One online step to ``s_new [N, S]``, Δ = ‖s_new − s_prev‖."""
+        if not self.config.uses_gp:
+            return self._point_belief(self.latent(state.encoder_params, s_new))
         amp, ell, noise = state.gp.positive()
         f = self.encode(state.encoder_params, s_new)
         return kalman.update(belief, safe_norm(s_new - s_prev), f, amp, ell, noise)
@@ -288,8 +533,12 @@ class HLPSAgent:
           target: ``[..., S]``.
 
         Returns:
-          ``(z [..., d], f [..., d])`` at the target.
+          ``(z [..., d], f [..., d])`` at the target (both the deterministic latent where
+          there is no GP layer).
         """
+        if not self.config.uses_gp:
+            z = self.latent(encoder_params, target)
+            return z, z
         x = jnp.concatenate([prefix, target[..., None, :]], axis=-2)  # [..., T, S]
         keep = jnp.concatenate(
             [_reverse_cumprod(1.0 - flags), jnp.ones(flags.shape[:-1] + (1,))], axis=-1
@@ -315,6 +564,11 @@ class HLPSAgent:
             high_obs=obs,
             seg_reward=jnp.zeros(n, jnp.float32),
             seg_success=jnp.zeros(n, jnp.float32),
+            steps_done=jnp.zeros(n, jnp.int32),
+            seg_start=jnp.zeros(n, jnp.int32),
+            episode_success=jnp.zeros(n, jnp.float32),
+            success_rate=jnp.zeros(n, jnp.float32),
+            explored=jnp.zeros(n, jnp.float32),
         )
 
     def act(
@@ -322,7 +576,7 @@ class HLPSAgent:
     ):
         """``(action [N, A], carry)``: a new subgoal where a segment starts, then the low level."""
         cfg, obs = self.config, env_state.obs
-        k_high, k_low = jax.random.split(key)
+        k_high, k_low, k_explore = jax.random.split(key, 3)
         r = cfg.high_action_range
         if deterministic:
             a_high = sac.act(state.high, obs, k_high, deterministic=True)
@@ -337,6 +591,9 @@ class HLPSAgent:
             )
         new = carry.seg_step == 0
         z = carry.kalman.z_mean
+        explored = jnp.zeros_like(carry.explored)
+        if cfg.exploration == "hess" and not deterministic:
+            a_high, explored = self.explore_action(state, carry, z, a_high, k_explore, env_steps)
         a_high = jnp.where(new[:, None], a_high, carry.high_action)
         subgoal = jnp.where(
             new[:, None], jnp.clip(z + a_high, -cfg.subgoal_range, cfg.subgoal_range), carry.subgoal
@@ -347,6 +604,8 @@ class HLPSAgent:
             high_obs=jnp.where(new[:, None], obs, carry.high_obs),
             seg_reward=jnp.where(new, 0.0, carry.seg_reward),
             seg_success=jnp.where(new, 0.0, carry.seg_success),
+            seg_start=jnp.where(new, carry.steps_done, carry.seg_start),
+            explored=jnp.where(new, explored, carry.explored),
         )
         low_obs = jnp.concatenate([self.state_of(obs), subgoal], axis=-1)
         if deterministic:
@@ -358,6 +617,45 @@ class HLPSAgent:
             None,
         )
         return action, carry
+
+    def explore_action(self, state: HLPSState, carry: HLPSCarry, z, a_high, key, env_steps):
+        """HESS's active subgoal selection (Li et al., 2022, ``select_by_count``).
+
+        With probability ``σ(1 − 2x)``, ``x = 10 ×`` the running episode success rate, and
+        once ``hess_explore_start`` env steps are done, the subgoal is the candidate state
+        (buffer states in ``explore.candidates``) within ``hess_radius`` of ``z`` in latent
+        space with the lowest score ``count + w·potential`` of its hashed cell (w =
+        ``hess_potential_coeff`` after ``hess_potential_start`` env steps, else 0), pushed
+        ``hess_push`` further from ``z`` (also after ``hess_potential_start``). The count is
+        the cell's visit count, not HESS's discounted future count along stored trajectories
+        (docs/methods.md). The stored high-level action is that subgoal's offset from ``z``,
+        clipped to the action box.
+
+        Returns ``(a_high [N, d], explored [N] float)``.
+        """
+        cfg, ex = self.config, state.explore
+        cz = self.latent(state.encoder_params, ex.candidates)  # [M, d]
+        cells = self.latent_cell(cz)
+        use_potential = env_steps >= cfg.hess_potential_start
+        potential = ex.potential_sum[cells] / jnp.maximum(ex.potential_n[cells], 1.0)
+        score = (
+            ex.counts[cells] + jnp.where(use_potential, cfg.hess_potential_coeff, 0.0) * potential
+        )
+        near = safe_norm(cz[None] - z[:, None]) < cfg.hess_radius  # [N, M]
+        masked = jnp.where(near, score[None], jnp.inf)
+        best = jnp.argmin(masked, axis=-1)
+        away = cz[best] - z
+        push = jnp.where(use_potential, cfg.hess_push, 0.0)
+        target = cz[best] + push * away / (safe_norm(away)[:, None] + 1e-6)
+        r = cfg.high_action_range
+        explore_a = jnp.clip(target - z, -r, r)
+        p = jax.nn.sigmoid(1.0 - 2.0 * 10.0 * jnp.mean(carry.success_rate))
+        chosen = (
+            (jax.random.uniform(key, z.shape[:1]) < p)
+            & jnp.any(near, axis=-1)
+            & (env_steps >= cfg.hess_explore_start)
+        )
+        return jnp.where(chosen[:, None], explore_a, a_high), chosen.astype(jnp.float32)
 
     def observe(self, state: HLPSState, carry: HLPSCarry, env_state, action, next_state):
         """``(carry, item, info)`` after one env step: Kalman step (restart at episode ends),
@@ -376,12 +674,14 @@ class HLPSAgent:
         seg_success = jnp.maximum(carry.seg_success, success)
         seg_end = (carry.seg_step + 1 >= cfg.k) | (done > 0)
         stop = jnp.maximum(terminal, seg_success) if cfg.terminal_on_success else terminal
-        high_item = Transition(
+        high_item = HighItem(
             obs=carry.high_obs,
             action=carry.high_action,
             reward=seg_reward,
             next_obs=final_obs,
             discount=1.0 - stop,
+            seg_start=carry.seg_start,
+            seg_len=carry.seg_step + 1,
         )
         low_item = LowItem(
             state=s,
@@ -391,11 +691,15 @@ class HLPSAgent:
             done=done,
             discount=1.0 - terminal,
             z_next=belief.z_mean,
+            seg_end=seg_end.astype(jnp.float32),
         )
         # A new episode restarts the filter at its first state.
         s_first = self.state_of(next_state.obs)
         restart = self.kalman_start(state, s_first)
         reset = done > 0
+        episode_success = jnp.maximum(carry.episode_success, success)
+        # Running mean over about the last 50 episodes (HESS counts successes in its last 50).
+        rate = carry.success_rate + reset * (episode_success - carry.success_rate) / 50.0
         belief = jax.tree.map(
             lambda a, b: jnp.where(reset.reshape(reset.shape + (1,) * (a.ndim - 1)), a, b),
             restart,
@@ -407,11 +711,15 @@ class HLPSAgent:
             seg_step=jnp.where(seg_end, 0, carry.seg_step + 1),
             seg_reward=seg_reward,
             seg_success=seg_success,
+            steps_done=carry.steps_done + 1,
+            episode_success=jnp.where(reset, 0.0, episode_success),
+            success_rate=rate,
         )
         gap = safe_norm(low_item.z_next - low_item.subgoal)
         info = {
             "segments": seg_end.astype(jnp.float32),
             "subgoal_distance_sum": gap * seg_end,
+            "explored_sum": carry.explored * seg_end,
         }
         return carry, (low_item, high_item, jnp.all(seg_end)), info
 
@@ -479,9 +787,17 @@ class HLPSAgent:
             "done": replay.gather(sub("done"), env, offs),
         }
 
-    def representation_loss(self, encoder_params, gp: GPParams, batch: dict) -> jax.Array:
-        """Eq. objective on a triplet batch; triplets crossing an episode end weigh 0."""
-        t, w = self.config.window, self.config.triplet_window
+    def representation_loss(
+        self, encoder_params, gp: GPParams, batch: dict, encoder_old=None, stability=0.0
+    ) -> jax.Array:
+        """The representation objective on a triplet batch; triplets crossing an episode end
+        weigh 0. ``objective='hlps'``: Eq. objective on (f, z); ``'triplet'``: LESSON's
+        slowness hinge on z (the GP posterior means for HLPS-B, the encoder output for
+        LESSON/HESS/HLPS-A). With ``encoder_old`` (HESS), ``stability ×`` the mean
+        ‖φ(s_i) − φ_old(s_i)‖² over the better-learned half of the batch (per-triplet loss at
+        or below its median: the paper's reading, see docs/methods.md) is added."""
+        cfg = self.config
+        t, w = cfg.window, cfg.triplet_window
         states, nxt, done = batch["states"], batch["next"], batch["done"]
         b = done.shape[0]
         zero = jnp.zeros((b, min(1, t - 1)))
@@ -497,40 +813,177 @@ class HLPSAgent:
         target = jnp.stack([head[:, t - 1], nxt[:, 0], nxt[:, 1]])  # [3, B, S]
         z, f = self.window_latent(encoder_params, gp, prefix, flags, target)
         valid = 1.0 - jnp.max(done[:, t - 1 : w - 1], axis=-1, initial=0.0)
-        return hlps_loss(f[0], f[1], f[2], z[0], z[1], z[2], weights=valid)
+        if cfg.objective == "hlps":
+            return hlps_loss(f[0], f[1], f[2], z[0], z[1], z[2], weights=valid)
+        terms = lesson_terms(z[0], z[1], z[2], cfg.triplet_margin)
+        loss = jnp.sum(valid * terms) / jnp.maximum(jnp.sum(valid), 1.0)
+        if encoder_old is None:
+            return loss
+        s_i = target[0]
+        drift = jnp.sum(
+            jnp.square(
+                self.encode(encoder_params, s_i)
+                - jax.lax.stop_gradient(self.encode(encoder_old, s_i))
+            ),
+            axis=-1,
+        )
+        easy = valid * (jax.lax.stop_gradient(terms) <= jnp.median(jax.lax.stop_gradient(terms)))
+        return loss + stability * jnp.sum(easy * drift) / jnp.maximum(jnp.sum(easy), 1.0)
+
+    # --- baselines' pieces ---------------------------------------------------------------
+    def hiro_relabel(
+        self, state: HLPSState, low_buffer: replay.ReplayState, env, items, key, writes
+    ):
+        """HIRO's off-policy correction (Nachum et al., 2018) for sampled high-level
+        transitions ``items`` (``HighItem`` leaves ``[B, ...]`` of envs ``env [B]``).
+
+        Candidates (``correction_candidates`` in all): the stored action, the achieved offset
+        ``z(s_{t+k}) − z(s_t)``, and samples from ``N(offset, (½·range)²)``, clipped to the
+        action box. The winner maximises the low level's log-likelihood of the segment's
+        stored actions under its deterministic policy, ``−Σ_i ‖a_i − μ(s_i, g̃)‖²`` (actions
+        are already in [−1, 1]), with ``g̃ = clip(z(s_t) + ã, ±subgoal_range)`` held over the
+        segment (the absolute subgoal: HIRO's goal transition ``s + g − s'`` keeps exactly
+        this point fixed). Segments whose steps are no longer in the low buffer
+        (``writes − seg_start > size``) keep their action.
+
+        Returns ``(actions [B, d], changed [] fraction of relabelled transitions)``.
+        """
+        cfg, k = self.config, self.config.k
+        b, d = env.shape[0], cfg.latent_dim
+        cols = (items.seg_start[:, None] + jnp.arange(k)) % low_buffer.capacity  # [B, k]
+        steps = jax.tree.map(lambda buf: buf[env[:, None], cols], low_buffer.data)
+        mask = (jnp.arange(k)[None] < items.seg_len[:, None]).astype(jnp.float32)
+        stored = writes - items.seg_start <= low_buffer.size
+        z0 = self.latent(state.encoder_params, self.state_of(items.obs))
+        offset = self.latent(state.encoder_params, self.state_of(items.next_obs)) - z0
+        r = cfg.high_action_range
+        noise = 0.5 * r * jax.random.normal(key, (cfg.correction_candidates - 2, b, d))
+        cands = jnp.concatenate([items.action[None], offset[None], offset[None] + noise])
+        cands = jnp.clip(cands, -r, r)  # [C, B, d]
+        goals = jnp.clip(z0[None] + cands, -cfg.subgoal_range, cfg.subgoal_range)
+        c = cands.shape[0]
+        low_obs = jnp.concatenate(
+            [
+                jnp.broadcast_to(steps.state[None], (c,) + steps.state.shape),
+                jnp.broadcast_to(goals[:, :, None], (c, b, k, d)),
+            ],
+            axis=-1,
+        )
+        mu = sac.act(state.low, low_obs, key, deterministic=True)  # [C, B, k, A]
+        score = -jnp.sum(mask * jnp.sum(jnp.square(steps.action[None] - mu), -1), -1)
+        best = jnp.where(stored, jnp.argmax(score, axis=0), 0)
+        chosen = jnp.take_along_axis(cands, best[None, :, None], axis=0)[0]
+        return chosen, jnp.mean(best != 0)
+
+    def mark_adjacency(self, adjacency: AdjacencyState, buffer: replay.ReplayState):
+        """HRAC's adjacency from the newest step of every env: its cell and the cells of the
+        previous ``k − 1`` states of the same episode are marked adjacent (both ways)."""
+        k = self.config.k
+        cols = (buffer.head - 1 - jnp.arange(k)) % buffer.capacity  # newest first
+        cells = self.cell_of(buffer.data.next_state[:, cols, :2])  # [N, k]
+        same = jnp.cumprod(1.0 - buffer.data.done[:, cols[1:]], axis=-1)  # [N, k−1]
+        valid = (same * (jnp.arange(1, k) < buffer.size)).astype(jnp.uint8)
+        now = jnp.broadcast_to(cells[:, :1], cells[:, 1:].shape)
+        adjacent = adjacency.adjacent.at[now, cells[:, 1:]].max(valid)
+        adjacent = adjacent.at[cells[:, 1:], now].max(valid)
+        visited = adjacency.visited.at[cells[:, 0]].set(1.0)
+        return adjacency.replace(adjacent=adjacent, visited=visited)
+
+    def adjacency_batch_loss(self, params, adjacency: AdjacencyState, key) -> jax.Array:
+        """HRAC's contrastive loss on ``adjacency_batch`` pairs of visited cells (a cell is
+        adjacent to itself)."""
+        logits = jnp.where(adjacency.visited > 0, 0.0, -jnp.inf)
+        pairs = jax.random.categorical(key, logits, shape=(2, self.config.adjacency_batch))
+        label = jnp.maximum(adjacency.adjacent[pairs[0], pairs[1]], pairs[0] == pairs[1])
+        psi = self.adjacency_net.apply(params, self.cell_centre(pairs))
+        return adjacency_loss(psi[0], psi[1], label)
+
+    def adjacency_penalty(self, params):
+        """HRAC's high-level constraint ``λ·mean max(0, ‖ψ(s) − ψ(g)‖ − (m₊ + m₋)/2)`` for
+        SAC's actor, with ``g = clip(s_xy + a)``."""
+        cfg = self.config
+
+        def penalty(obs, action):
+            xy = obs[..., :2]
+            goal = jnp.clip(xy + action, -cfg.subgoal_range, cfg.subgoal_range)
+            psi = self.adjacency_net.apply(params, jnp.stack([xy, goal]))
+            return cfg.adjacency_coeff * jnp.mean(
+                jnp.maximum(0.0, safe_norm(psi[0] - psi[1]) - 1.1)
+            )
+
+        return penalty
+
+    def count_visits(self, explore: ExploreState, buffer: replay.ReplayState, key) -> ExploreState:
+        """HESS's bookkeeping for the newest step of every env: its cell's visit count (φ_old),
+        the shortfall ‖z(s_{t+k}) − g‖ of subgoals whose segment just ended (in the subgoal's
+        cell), and fresh candidate states from the buffer."""
+        newest = jax.tree.map(lambda x: x[:, (buffer.head - 1) % buffer.capacity], buffer.data)
+        cells = self.latent_cell(self.encode(explore.encoder_old, newest.next_state))
+        goal_cells = self.latent_cell(newest.subgoal)
+        shortfall = safe_norm(newest.z_next - newest.subgoal)
+        candidates = replay.sample(buffer, key, self.config.hess_candidates).state[:, 0]
+        return explore.replace(
+            counts=explore.counts.at[cells].add(1.0),
+            potential_sum=explore.potential_sum.at[goal_cells].add(newest.seg_end * shortfall),
+            potential_n=explore.potential_n.at[goal_cells].add(newest.seg_end),
+            candidates=candidates,
+        )
 
     # --- learning ------------------------------------------------------------------------
     def update(
         self, state: HLPSState, buffers: HLPSBuffers, key, num_updates: int = 1, env_steps=0
     ):
         """One training step's updates for ``N = buffers.low.num_envs`` env steps starting at
-        ``env_steps``: ``num_updates`` (low SAC + encoder) pairs, the high-level SAC and GP steps
-        that fall due (see :func:`due`). Returns ``(state, metrics)``; ``high_*`` metrics are
-        sums over the ``high_updates`` done."""
+        ``env_steps``: ``num_updates`` (low SAC + representation) pairs, the high-level SAC and
+        GP steps that fall due (see :func:`due`), and the baselines' bookkeeping. Returns
+        ``(state, metrics)``; ``high_*`` metrics are sums over the ``high_updates`` done."""
         cfg, n = self.config, buffers.low.num_envs
-        k_low, k_rep, k_high, k_gp = jax.random.split(key, 4)
+        k_low, k_rep, k_high, k_gp, k_extra = jax.random.split(key, 5)
         enc_tx, gp_tx = self._optimizers()
+        adjacency, explore = state.adjacency, state.explore
+        if adjacency is not None:
+            adjacency = self.mark_adjacency(adjacency, buffers.low)
+        stability = 0.0
+        if explore is not None:
+            explore = self.count_visits(explore, buffers.low, k_extra)
+            lo, hi = cfg.hess_stability
+            stability = jnp.where(env_steps >= cfg.hess_stability_switch, hi, lo)
 
-        # Low level and encoder, num_updates times; rewards use φ as of this step's start.
+        # Low level and representation, num_updates times; rewards use φ as of this step.
         u, b = num_updates, self.batch_size
         k_lb, k_lu = jax.random.split(k_low)
         lows = self.low_batch(state, buffers.low, k_lb, u * b)
         lows = jax.tree.map(lambda x: x.reshape((u, b) + x.shape[1:]), lows)
         trips = self.triplets(buffers.low, k_rep, u * cfg.encoder_batch)
         trips = jax.tree.map(lambda x: x.reshape((u, cfg.encoder_batch) + x.shape[1:]), trips)
+        adj_tx = optax.adam(cfg.adjacency_lr)
+        old = explore.encoder_old if explore is not None else None
 
-        def low_and_encoder(carry, xs):
-            low, enc, enc_opt = carry
+        def low_and_representation(carry, xs):
+            low, enc, enc_opt, adj = carry
             batch, trip, k = xs
             low, m = sac.update(low, batch, k)
-            loss, grads = jax.value_and_grad(self.representation_loss)(enc, state.gp, trip)
-            upd, enc_opt = enc_tx.update(grads, enc_opt, enc)
-            enc = optax.apply_updates(enc, upd)
-            return (low, enc, enc_opt), {**{f"low_{k}": v for k, v in m.items()}, "repr_loss": loss}
+            out = {f"low_{name}": v for name, v in m.items()}
+            out["repr_loss"] = jnp.zeros(())
+            if cfg.learns_encoder:
+                loss, grads = jax.value_and_grad(self.representation_loss)(
+                    enc, state.gp, trip, old, stability
+                )
+                upd, enc_opt = enc_tx.update(grads, enc_opt, enc)
+                enc = optax.apply_updates(enc, upd)
+                out["repr_loss"] = loss
+            if adj is not None:
+                loss, grads = jax.value_and_grad(self.adjacency_batch_loss)(
+                    adj.params, adj, jax.random.fold_in(k, 1)
+                )
+                upd, opt = adj_tx.update(grads, adj.opt, adj.params)
+                adj = adj.replace(params=optax.apply_updates(adj.params, upd), opt=opt)
+                out["adjacency_loss"] = loss
+            return (low, enc, enc_opt, adj), out
 
-        (low, enc, enc_opt), m_low = jax.lax.scan(
-            low_and_encoder,
-            (state.low, state.encoder_params, state.encoder_opt),
+        (low, enc, enc_opt, adjacency), m_low = jax.lax.scan(
+            low_and_representation,
+            (state.low, state.encoder_params, state.encoder_opt, adjacency),
             (lows, trips, jax.random.split(k_lu, u)),
         )
         metrics = jax.tree.map(jnp.mean, m_low)
@@ -539,29 +992,58 @@ class HLPSAgent:
         # stored (the official code waits for more than its batch of 128).
         stored = buffers.high.size * n
         n_high = jnp.where(stored >= cfg.high_batch, due(env_steps, n, cfg.k), 0)
-        zeros = {f"high_{k}": jnp.zeros(()) for k in ("critic_loss", "actor_loss", "alpha", "q")}
+        names = ("critic_loss", "actor_loss", "alpha", "q")
+        zeros = {f"high_{name}": jnp.zeros(()) for name in names}
+        if cfg.correction == "hiro":
+            zeros["relabel_changed"] = jnp.zeros(())
+        penalty = self.adjacency_penalty(adjacency.params) if adjacency is not None else None
+        writes = env_steps // n + 1  # low-level items written per env, this step's included
+        relabel_state = state.replace(low=low, encoder_params=enc)
 
         def high_step(i, carry):
             high, sums = carry
-            kb, ku = jax.random.split(jax.random.fold_in(k_high, i))
-            batch = jax.tree.map(lambda x: x[:, 0], replay.sample(buffers.high, kb, cfg.high_batch))
-            high, m = sac.update(high, batch, ku)
-            return high, {k: sums[k] + m[k[5:]] for k in sums}
+            kb, ku, kr = jax.random.split(jax.random.fold_in(k_high, i), 3)
+            env, start = replay.sample_indices(buffers.high, kb, cfg.high_batch)
+            items = jax.tree.map(
+                lambda x: x[:, 0], replay.gather(buffers.high, env, start[:, None])
+            )
+            batch = items.transition()
+            sums = dict(sums)
+            if cfg.correction == "hiro":
+                action, changed = self.hiro_relabel(
+                    relabel_state, buffers.low, env, items, kr, writes
+                )
+                batch = batch.replace(action=action)
+                sums["relabel_changed"] = sums["relabel_changed"] + changed
+            high, m = sac.update(high, batch, ku, actor_penalty=penalty)
+            for name in names:
+                sums[f"high_{name}"] = sums[f"high_{name}"] + m[name]
+            return high, sums
 
         high, high_sums = repeat(n_high, math.ceil(n / cfg.k), high_step, (state.high, zeros))
 
         # GP hyper-parameters: one step per m env steps, same objective, encoder fixed.
-        n_gp = due(env_steps, n, cfg.gp_every)
-        bounds = self._gp_bounds()
+        gp, gp_opt, n_gp = state.gp, state.gp_opt, jnp.zeros((), jnp.int32)
+        if cfg.uses_gp:
+            n_gp = due(env_steps, n, cfg.gp_every)
+            bounds = self._gp_bounds()
 
-        def gp_step(i, carry):
-            gp, gp_opt = carry
-            trip = self.triplets(buffers.low, jax.random.fold_in(k_gp, i), cfg.encoder_batch)
-            grads = jax.grad(self.representation_loss, argnums=1)(enc, gp, trip)
-            upd, gp_opt = gp_tx.update(grads, gp_opt, gp)
-            return optax.apply_updates(gp, upd).clip(bounds), gp_opt
+            def gp_step(i, carry):
+                gp, gp_opt = carry
+                trip = self.triplets(buffers.low, jax.random.fold_in(k_gp, i), cfg.encoder_batch)
+                grads = jax.grad(self.representation_loss, argnums=1)(enc, gp, trip)
+                upd, gp_opt = gp_tx.update(grads, gp_opt, gp)
+                return optax.apply_updates(gp, upd).clip(bounds), gp_opt
 
-        gp, gp_opt = repeat(n_gp, math.ceil(n / cfg.gp_every), gp_step, (state.gp, state.gp_opt))
+            gp, gp_opt = repeat(n_gp, math.ceil(n / cfg.gp_every), gp_step, (gp, gp_opt))
+
+        if explore is not None:  # φ_old follows φ every hess_refresh_every env steps
+            refresh = due(env_steps, n, cfg.hess_refresh_every) > 0
+            explore = explore.replace(
+                encoder_old=jax.tree.map(
+                    lambda new, cur: jnp.where(refresh, new, cur), enc, explore.encoder_old
+                )
+            )
         amp, ell, noise = gp.positive()
         metrics.update(high_sums)
         metrics.update(
@@ -578,11 +1060,13 @@ class HLPSAgent:
             gp=gp,
             gp_opt=gp_opt,
             gp_steps=state.gp_steps + n_gp,
+            adjacency=adjacency,
+            explore=explore,
         )
         return new, metrics
 
     # --- logging -------------------------------------------------------------------------
-    LOG_COLUMNS = (
+    BASE_LOG_COLUMNS = (
         "low_critic_loss",
         "low_actor_loss",
         "low_alpha",
@@ -597,10 +1081,33 @@ class HLPSAgent:
         "gp_noise",
         "subgoal_distance",
     )
-    # Metrics averaged over their own counts rather than over training steps with updates.
-    METRIC_COUNTS = types.MappingProxyType(
-        {k: "high_updates" for k in LOG_COLUMNS if k.startswith("high_")}
-    )
+
+    @property
+    def LOG_COLUMNS(self) -> tuple[str, ...]:  # noqa: N802 (the agent interface's name)
+        """``metrics.csv`` columns: the HLPS ones, plus ``relabel_changed`` (HIRO's
+        correction), ``adjacency_loss`` (HRAC), ``explored`` (HESS: fraction of subgoals
+        from active exploration)."""
+        cfg, extra = self.config, ()
+        if cfg.correction == "hiro":
+            extra += ("relabel_changed",)
+        if cfg.adjacency_coeff > 0:
+            extra += ("adjacency_loss",)
+        if cfg.exploration == "hess":
+            extra += ("explored",)
+        return self.BASE_LOG_COLUMNS + extra
+
+    @property
+    def METRIC_COUNTS(self):  # noqa: N802
+        """Metrics averaged over their own counts rather than over training steps with
+        updates."""
+        return types.MappingProxyType(
+            {k: "high_updates" for k in self.LOG_COLUMNS if k.startswith("high_")}
+            | {"relabel_changed": "high_updates"}
+        )
+
     ROLLOUT_MEANS = types.MappingProxyType(
-        {"subgoal_distance": ("subgoal_distance_sum", "segments")}
+        {
+            "subgoal_distance": ("subgoal_distance_sum", "segments"),
+            "explored": ("explored_sum", "segments"),
+        }
     )

@@ -1,0 +1,311 @@
+"""Every plot and table of the paper's experiments from their CSVs alone (``make figures``):
+no training, no JAX. Reads ``results/<experiment>/runs.csv`` (and ``latents.csv``) written by
+:mod:`experiments.paper` and writes next to them:
+
+- ``curves.png``: success rate on the evaluation goal against env steps, one panel per
+  (task, variant), one curve per method: the mean over seeds with a 95 % confidence band
+  (mean ± t₀.₉₇₅ · s.e., Student's t with seeds − 1 degrees of freedom);
+- ``table.md``: the final success (last evaluation of each run) as mean ± s.e. over seeds,
+  with the paper's number beside it where the paper has one;
+- ``latents.png`` (experiment ``latents``): trajectories in the learned 2-d latent space,
+  coloured red → blue over time, subgoals as stars, with an x–y minimap, one column per
+  training stage;
+
+and ``results/README.md``: what has been run, at what budget, on which device, next to the
+paper's numbers.
+
+    python -m experiments.figures [--results results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+METRIC = "success_eval_goal"
+LABELS = {
+    "hlps": "HLPS",
+    "hlps_a": "HLPS-A",
+    "hlps_b": "HLPS-B",
+    "hess": "HESS",
+    "lesson": "LESSON",
+    "hrac": "HRAC",
+    "hiro": "HIRO",
+    "oracle": "Oracle",
+    "td3": "TD3",
+    "sac": "SAC",
+}
+
+# The paper's final success rates (mean, s.e.): Table 1 (10 M steps, σ = 0.1) and Table 3
+# (5 M steps, deterministic), keyed by (experiment, task, variant, method).
+_T1_METHODS = ("hlps", "hess", "lesson", "hrac")  # TD3: 0.00 ± 0.00 everywhere
+_T1 = {  # per task: dense, sparse, dense with image, sparse with image; (mean, s.e.) pairs
+    "antmaze": [
+        (0.90, 0.04, 0.86, 0.01, 0.81, 0.04, 0.76, 0.06),
+        (0.93, 0.05, 0.84, 0.01, 0.77, 0.10, 0.83, 0.06),
+        (0.83, 0.06, 0.78, 0.05, 0.73, 0.05, 0.00, 0.00),
+        (0.79, 0.07, 0.67, 0.12, 0.71, 0.05, 0.00, 0.00),
+    ],
+    "antpush": [
+        (0.93, 0.01, 0.80, 0.04, 0.71, 0.02, 0.01, 0.00),
+        (0.91, 0.01, 0.77, 0.05, 0.71, 0.02, 0.08, 0.03),
+        (0.84, 0.05, 0.70, 0.03, 0.24, 0.01, 0.01, 0.01),
+        (0.87, 0.03, 0.73, 0.06, 0.67, 0.03, 0.00, 0.00),
+    ],
+    "antfall": [
+        (0.69, 0.03, 0.54, 0.01, 0.49, 0.03, 0.11, 0.09),
+        (0.79, 0.01, 0.29, 0.05, 0.54, 0.02, 0.24, 0.07),
+        (0.66, 0.01, 0.54, 0.07, 0.19, 0.02, 0.28, 0.10),
+        (0.74, 0.04, 0.30, 0.02, 0.32, 0.01, 0.00, 0.00),
+    ],
+    "antfourrooms": [
+        (0.93, 0.02, 0.80, 0.01, 0.76, 0.03, 0.65, 0.03),
+        (0.89, 0.04, 0.82, 0.08, 0.77, 0.01, 0.76, 0.01),
+        (0.61, 0.02, 0.42, 0.06, 0.34, 0.04, 0.00, 0.00),
+        (0.57, 0.03, 0.42, 0.07, 0.21, 0.01, 0.00, 0.00),
+    ],
+}
+_T3 = {
+    "hlps": (0.96, 0.00, 0.93, 0.03, 0.90, 0.01, 0.74, 0.02),
+    "hess": (0.91, 0.01, 0.85, 0.02, 0.80, 0.02, 0.56, 0.02),
+    "lesson": (0.89, 0.06, 0.74, 0.15, 0.74, 0.02, 0.54, 0.03),
+    "hrac": (0.90, 0.03, 0.83, 0.03, 0.01, 0.00, 0.45, 0.08),
+    "hiro": (0.71, 0.02, 0.57, 0.05, 0.00, 0.00, 0.13, 0.07),
+    "oracle": (0.64, 0.11, 0.56, 0.09, 0.70, 0.05, 0.28, 0.09),
+    "td3": (0.00, 0.00, 0.00, 0.00, 0.01, 0.00, 0.00, 0.00),
+}
+
+
+def paper_numbers() -> dict:
+    out = {}
+    variants = ("dense", "sparse", "dense_image", "sparse_image")
+    for task, rows in _T1.items():
+        for variant, row in zip(variants, rows, strict=True):
+            for i, method in enumerate(_T1_METHODS):
+                out[("table1", task, variant, method)] = (row[2 * i], row[2 * i + 1])
+            out[("table1", task, variant, "td3")] = (0.0, 0.0)
+    for method, row in _T3.items():
+        for i, task in enumerate(("antmaze", "antmaze_large", "antpush", "antfall")):
+            out[("table3", task, "deterministic", method)] = (row[2 * i], row[2 * i + 1])
+    return out
+
+
+PAPER = paper_numbers()
+
+
+# --- data --------------------------------------------------------------------------------
+def read_csv(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _float(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def curves_of(rows: list[dict], metric: str = METRIC) -> dict:
+    """``{(task, variant): {method: (steps [T], values [seeds, T])}}`` from runs.csv rows
+    (steps where not every seed has a value are dropped)."""
+    table: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(dict)))
+    for r in rows:
+        key = (r["task"], r["variant"])
+        table[key][r["method"]][int(r["seed"])][int(float(r["env_steps"]))] = _float(r[metric])
+    out: dict = {}
+    for key, methods in table.items():
+        out[key] = {}
+        for method, seeds in methods.items():
+            steps = sorted(set.intersection(*(set(s) for s in seeds.values())))
+            values = np.array([[seeds[s][t] for t in steps] for s in sorted(seeds)])
+            out[key][method] = (np.array(steps), values)
+    return out
+
+
+def mean_ci(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(mean, s.e., 95 % half-width)`` over seeds (axis 0); s.e. 0 for one seed."""
+    n = values.shape[0]
+    mean = np.nanmean(values, axis=0)
+    se = np.nanstd(values, axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.zeros_like(mean)
+    return mean, se, _t975(n - 1) * se
+
+
+def _t975(dof: int) -> float:
+    if dof < 1:
+        return 0.0
+    try:
+        from scipy.stats import t
+
+        return float(t.ppf(0.975, dof))
+    except ImportError:  # normal approximation
+        return 1.96
+
+
+def final_table(rows: list[dict], experiment: str) -> str:
+    """Markdown: rows (task, variant), columns methods, cells ``ours (paper)``."""
+    curves = curves_of(rows)
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    head = "| task | variant | " + " | ".join(LABELS.get(m, m) for m in methods) + " |"
+    lines = [head, "|" + " --- |" * (len(methods) + 2)]
+    for (task, variant), by_method in sorted(curves.items()):
+        cells = []
+        for m in methods:
+            if m not in by_method:
+                cells.append("–")
+                continue
+            steps, values = by_method[m]
+            mean, se, _ = mean_ci(values[:, -1:])
+            cell = f"{mean[0]:.2f} ± {se[0]:.2f}"
+            paper = PAPER.get((experiment, task, variant, m))
+            if paper:
+                cell += f" ({paper[0]:.2f} ± {paper[1]:.2f})"
+            cells.append(cell)
+        lines.append(f"| {task} | {variant} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --- plots -------------------------------------------------------------------------------
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(rows: list[dict], title: str, path: Path, metric: str = METRIC):
+    """Learning curves with 95 % bands; returns the figure (one ``Line2D`` per method and
+    panel)."""
+    plt = _pyplot()
+    curves = curves_of(rows, metric)
+    keys = sorted(curves)
+    cols = min(4, len(keys))
+    nrows = math.ceil(len(keys) / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4 * cols, 3.2 * nrows), squeeze=False)
+    for ax in axes.flat[len(keys) :]:
+        ax.set_visible(False)
+    for ax, key in zip(axes.flat, keys, strict=False):
+        for method, (steps, values) in curves[key].items():
+            mean, _, half = mean_ci(values)
+            ax.plot(steps, mean, label=f"{LABELS.get(method, method)} ({values.shape[0]})")
+            ax.fill_between(steps, mean - half, mean + half, alpha=0.2)
+        ax.set_title(f"{key[0]} · {key[1]}", fontsize=9)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(metric.replace("_", " "))
+        ax.set_ylim(-0.05, 1.05)
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return fig
+
+
+def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
+    """The latent-space figure: per training stage (columns, evenly picked among the saved
+    evaluations of seed 0's first eval episode), the latent trajectory coloured red → blue
+    over time, subgoals as stars, and the x–y path as a minimap. Returns the figure."""
+    plt = _pyplot()
+    seed = min(int(r["seed"]) for r in rows)
+    rows = [r for r in rows if int(r["seed"]) == seed]
+    stages = sorted({int(r["env_steps"]) for r in rows})
+    if len(stages) > max_stages:
+        stages = [stages[round(i)] for i in np.linspace(0, len(stages) - 1, max_stages)]
+    fig, axes = plt.subplots(1, len(stages), figsize=(4 * len(stages), 4), squeeze=False)
+    for ax, stage in zip(axes[0], stages, strict=True):
+        pts = sorted((r for r in rows if int(r["env_steps"]) == stage), key=lambda r: int(r["t"]))
+        z = np.array([[_float(r["z0"]), _float(r["z1"])] for r in pts])
+        g = np.array([[_float(r["g0"]), _float(r["g1"])] for r in pts])
+        xy = np.array([[_float(r["x"]), _float(r["y"])] for r in pts])
+        colour = plt.cm.coolwarm_r(np.linspace(0, 1, len(z)))  # red (start) → blue (end)
+        ax.scatter(z[:, 0], z[:, 1], c=colour, s=6)
+        ax.scatter(*np.unique(g, axis=0).T, marker="*", s=90, c="gold", edgecolors="k")
+        ax.set_title(f"{stage:,} env steps", fontsize=9)
+        ax.set_xlabel("z₁")
+        ax.set_ylabel("z₂")
+        inset = ax.inset_axes([0.68, 0.68, 0.3, 0.3])
+        inset.scatter(xy[:, 0], xy[:, 1], c=colour, s=2)
+        inset.set_xticks([])
+        inset.set_yticks([])
+        inset.set_title("x–y", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return fig
+
+
+# --- driver ------------------------------------------------------------------------------
+def build(results: Path) -> list[Path]:
+    """Rebuild every figure and table under ``results``; returns the files written."""
+    written = []
+    summary = []
+    for exp_dir in sorted(p for p in results.iterdir() if (p / "runs.csv").exists()):
+        rows = read_csv(exp_dir / "runs.csv")
+        if not rows:
+            continue
+        experiment = exp_dir.name
+        plot_curves(rows, experiment, exp_dir / "curves.png")
+        (exp_dir / "table.md").write_text(final_table(rows, experiment))
+        written += [exp_dir / "curves.png", exp_dir / "table.md"]
+        if (exp_dir / "latents.csv").exists():
+            plot_latents(read_csv(exp_dir / "latents.csv"), exp_dir / "latents.png")
+            written.append(exp_dir / "latents.png")
+        manifest = {}
+        if (exp_dir / "manifest.json").exists():
+            manifest = json.loads((exp_dir / "manifest.json").read_text())
+        steps = max(int(float(r["env_steps"])) for r in rows)
+        seeds = len({r["seed"] for r in rows})
+        runs = len({(r["task"], r["variant"], r["method"]) for r in rows})
+        summary.append(
+            f"| [{experiment}]({experiment}/table.md) | {runs} | {steps:,} | {seeds} | "
+            f"{manifest.get('device', '?')} ({manifest.get('backend', '?')}) | "
+            f"{manifest.get('date', '?')} |"
+        )
+    readme = results / "README.md"
+    readme.write_text(README_HEAD + "\n".join(summary) + "\n" + README_TAIL)
+    written.append(readme)
+    return written
+
+
+README_HEAD = """# Results
+
+Written by `make figures` (`experiments/figures.py`) from the CSVs that `experiments/paper.py`
+collects; do not edit by hand. Each experiment's `table.md` puts our final success rate
+(mean ± s.e. over seeds, last evaluation) next to the paper's `(mean ± s.e.)` where the paper
+reports one, and `curves.png` shows the learning curves with 95 % bands.
+
+| experiment | runs | env steps per run | seeds | device | date |
+| --- | ---: | ---: | ---: | --- | --- |
+"""
+
+README_TAIL = """
+The paper's budgets are 10 M env steps (Table 1, the window sweep) and 5 M (Table 3, the noise
+sweep, ablation, transfer), 10 seeds. A row with fewer steps is a smoke version: its numbers
+show that the pipeline runs, not the paper's result. Reproduce with
+`python -m experiments.paper EXPERIMENT --steps N --seeds S`, then `make figures`.
+"""
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.figures")
+    parser.add_argument("--results", default="results")
+    args = parser.parse_args(argv)
+    results = Path(args.results)
+    if not results.is_dir():
+        parser.error(f"--results {results}: no such directory")
+    for path in build(results):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,334 @@
+"""The baselines' and ablations' distinctive pieces (hlps_jax.agents.hlps METHODS): HIRO's
+relabelling picks the maximum-likelihood candidate, HRAC's adjacency labels and loss, the
+LESSON objective and HESS's stability term inside the agent, HESS's novelty counts and
+subgoal choice; and every hierarchical method trains end to end through the trainer."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from hlps_jax import objective, replay, train
+from hlps_jax.agents.hlps import (
+    METHODS,
+    HighItem,
+    HLPSAgent,
+    HLPSConfig,
+    LowItem,
+    method_config,
+)
+from hlps_jax.config import preset, with_overrides
+from hlps_jax.sac import SACConfig
+
+SMALL = SACConfig(hidden=(16, 16))
+
+
+def make_agent(name, **kw):
+    base = HLPSConfig(
+        k=4,
+        window=2,
+        encoder_hidden=(8,),
+        high_action_range=3.0,
+        high=SMALL,
+        low=SMALL,
+        adjacency_hidden=(16,),
+        adjacency_cells=8,
+        adjacency_origin=-4.0,
+        hess_table=64,
+        hess_candidates=5,
+    )
+    cfg = dataclasses.replace(method_config(name, base), k=4, high_action_range=3.0, **kw)
+    env = envs.PointEnv(episode_length=20)
+    return HLPSAgent.for_env(cfg, env, batch_size=8, random_steps=0)
+
+
+def low_items(states, actions, done, subgoal=None, z_next=None, seg_end=None):
+    """LowItem leaves ``[N, L, ...]`` from per-step arrays (next_state = the state after)."""
+    n, length = done.shape
+    d = 2
+    return LowItem(
+        state=jnp.asarray(states[:, :-1], jnp.float32),
+        next_state=jnp.asarray(states[:, 1:], jnp.float32),
+        subgoal=jnp.zeros((n, length, d)) if subgoal is None else jnp.asarray(subgoal),
+        action=jnp.asarray(actions, jnp.float32),
+        done=jnp.asarray(done, jnp.float32),
+        discount=jnp.ones((n, length)),
+        z_next=jnp.zeros((n, length, d)) if z_next is None else jnp.asarray(z_next),
+        seg_end=jnp.zeros((n, length)) if seg_end is None else jnp.asarray(seg_end),
+    )
+
+
+def fill(items, capacity):
+    n = items.done.shape[0]
+    buf = replay.init(jax.tree.map(lambda x: x[0, 0], items), n, capacity)
+    for t in range(items.done.shape[1]):
+        buf = replay.insert(buf, jax.tree.map(lambda x, t=t: x[:, t], items))
+    return buf
+
+
+# --- HIRO ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def hiro():
+    agent = make_agent("hiro")
+    state = agent.create(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    k, b = agent.config.k, 6
+    # One segment per env: k states, its end state, and actions from the deterministic low
+    # policy towards the *achieved* offset (the candidate HIRO must find); steps past a short
+    # segment's length hold garbage actions that must be ignored.
+    states = rng.uniform(-2, 2, (b, k + 1, 2)).astype(np.float32)
+    seg_len = np.array([4, 4, 3, 2, 4, 4])
+    end = states[np.arange(b), seg_len]  # s_{t+len}
+    offset = np.clip(end - states[:, 0], -3, 3)
+    goal = states[:, 0] + offset
+    low_obs = np.concatenate([states[:, :k], np.repeat(goal[:, None], k, 1)], -1)
+    from hlps_jax import sac
+
+    actions = np.asarray(sac.act(state.low, jnp.asarray(low_obs), jax.random.PRNGKey(1), True))
+    actions = np.where(np.arange(k)[None, :, None] < seg_len[:, None, None], actions, 5.0)
+    buf = fill(low_items(states, actions, np.zeros((b, k))), capacity=k)
+    wrong = np.full((b, 2), -2.5, np.float32)
+    items = HighItem(
+        obs=jnp.asarray(np.concatenate([states[:, 0], np.zeros((b, 2))], -1)),
+        action=jnp.asarray(wrong),
+        reward=jnp.zeros(b),
+        next_obs=jnp.asarray(np.concatenate([end, np.zeros((b, 2))], -1)),
+        discount=jnp.ones(b),
+        seg_start=jnp.zeros(b, jnp.int32),
+        seg_len=jnp.asarray(seg_len, jnp.int32),
+    )
+    relabel = jax.jit(agent.hiro_relabel, static_argnums=())
+    return dict(
+        agent=agent,
+        state=state,
+        buf=buf,
+        items=items,
+        offset=offset,
+        wrong=wrong,
+        relabel=relabel,
+        actions=actions,
+        states=states,
+        seg_len=seg_len,
+    )
+
+
+def test_hiro_relabel_picks_the_maximum_likelihood_candidate(hiro):
+    h = hiro
+    env = jnp.arange(6)
+    chosen, changed = h["relabel"](h["state"], h["buf"], env, h["items"], jax.random.PRNGKey(2), 4)
+    np.testing.assert_allclose(np.asarray(chosen), h["offset"], atol=1e-6)
+    assert float(changed) == 1.0
+    # Brute force over the stored action, the offset and other points: the offset's
+    # log-likelihood (0, exact) beats every other candidate of each segment.
+    from hlps_jax import sac
+
+    def score(rel):
+        goal = h["states"][:, 0] + rel
+        obs = np.concatenate([h["states"][:, :4], np.repeat(goal[:, None], 4, 1)], -1)
+        mu = np.asarray(sac.act(h["state"].low, jnp.asarray(obs), jax.random.PRNGKey(0), True))
+        mask = np.arange(4)[None] < h["seg_len"][:, None]
+        return -np.sum(mask * np.sum((h["actions"] - mu) ** 2, -1), -1)
+
+    best = score(h["offset"])
+    np.testing.assert_allclose(best, 0.0, atol=1e-9)
+    assert np.all(score(h["wrong"]) < best - 1e-4)
+
+
+def test_hiro_keeps_the_action_of_segments_no_longer_in_the_buffer(hiro):
+    h = hiro
+    # After 4 more writes the segment's steps are overwritten (capacity 4, seg_start 0).
+    chosen, changed = h["relabel"](
+        h["state"], h["buf"], jnp.arange(6), h["items"], jax.random.PRNGKey(2), 5
+    )
+    np.testing.assert_array_equal(np.asarray(chosen), h["wrong"])
+    assert float(changed) == 0.0
+
+
+# --- HRAC ------------------------------------------------------------------------------
+def test_hrac_adjacency_marks_cells_within_k_steps_of_one_episode():
+    agent = make_agent("hrac")
+    k, cells = agent.config.k, agent.config.adjacency_cells
+    rng = np.random.default_rng(1)
+    n, length = 2, 14
+    xy = rng.integers(-4, 4, (n, length + 1, 2)).astype(np.float32) + rng.uniform(
+        -0.3, 0.3, (n, length + 1, 2)
+    )
+    done = np.zeros((n, length))
+    done[0, 5] = done[1, 9] = 1.0
+    items = low_items(xy, np.zeros((n, length, 2)), done)
+    state = agent.create(jax.random.PRNGKey(0))
+    adj = state.adjacency
+    buf = replay.init(jax.tree.map(lambda x: x[0, 0], items), n, 32)
+    mark = jax.jit(agent.mark_adjacency)
+    for t in range(length):
+        buf = replay.insert(buf, jax.tree.map(lambda x, t=t: x[:, t], items))
+        adj = mark(adj, buf)
+    # Brute force: next_state[t] and next_state[t−j], 1 ≤ j < k, no episode end in between.
+    want = np.zeros((cells * cells,) * 2, np.uint8)
+    cell = np.clip(np.round(xy[:, 1:] + 4).astype(int), 0, cells - 1)
+    flat = cell[..., 0] * cells + cell[..., 1]
+    for e in range(n):
+        for t in range(length):
+            for j in range(1, k):
+                if t - j >= 0 and not done[e, t - j : t].any():
+                    want[flat[e, t], flat[e, t - j]] = want[flat[e, t - j], flat[e, t]] = 1
+    np.testing.assert_array_equal(np.asarray(adj.adjacent), want)
+    visited = np.zeros(cells * cells)
+    visited[np.unique(flat)] = 1
+    np.testing.assert_array_equal(np.asarray(adj.visited), visited)
+
+
+def test_adjacency_loss_matches_numpy(rng):
+    a, b = rng.normal(size=(2, 32, 5)).astype(np.float32)
+    label = rng.integers(0, 2, 32)
+    d = np.linalg.norm(a - b, axis=-1)
+    want = np.mean(label * np.maximum(0, d - 1.0) + (1 - label) * np.maximum(0, 1.2 - d))
+    np.testing.assert_allclose(objective.adjacency_loss(a, b, label), want, rtol=1e-5)
+
+
+# --- LESSON / HESS objective -----------------------------------------------------------
+def triplet_batch(rng, b=16, t=2, s=2):
+    return {
+        "states": jnp.asarray(rng.normal(size=(b, 2 * t - 1, s)), jnp.float32),
+        "next": jnp.asarray(rng.normal(size=(b, 2, s)), jnp.float32),
+        "done": jnp.zeros((b, t + 4 - 1)),
+    }
+
+
+def test_lesson_objective_is_the_slowness_loss_of_the_encoder_outputs(rng):
+    agent = make_agent("lesson")
+    state = agent.create(jax.random.PRNGKey(0))
+    batch = triplet_batch(rng)
+    f = lambda x: agent.encode(state.encoder_params, x)  # noqa: E731
+    want = objective.lesson_loss(
+        f(batch["states"][:, 1]), f(batch["next"][:, 0]), f(batch["next"][:, 1])
+    )
+    got = agent.representation_loss(state.encoder_params, state.gp, batch)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    # HESS's stability term: λ·mean ‖φ − φ_old‖² over the triplets at or below the median loss.
+    old = agent.create(jax.random.PRNGKey(9)).encoder_params
+    terms = np.asarray(
+        objective.lesson_terms(
+            f(batch["states"][:, 1]), f(batch["next"][:, 0]), f(batch["next"][:, 1])
+        )
+    )
+    s_i = batch["states"][:, 1]
+    drift = np.sum((np.asarray(f(s_i)) - np.asarray(agent.encode(old, s_i))) ** 2, -1)
+    easy = terms <= np.median(terms)
+    with_reg = agent.representation_loss(state.encoder_params, state.gp, batch, old, 0.1)
+    np.testing.assert_allclose(with_reg - got, 0.1 * drift[easy].mean(), rtol=1e-4)
+
+
+# --- HESS exploration ------------------------------------------------------------------
+def test_hess_counts_the_hashed_latent_cell_of_every_new_state():
+    agent = make_agent("hess")
+    state = agent.create(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(3)
+    n, length = 3, 6
+    xy = rng.uniform(-3, 3, (n, length + 1, 2)).astype(np.float32)
+    subgoal = rng.uniform(-3, 3, (n, length, 2)).astype(np.float32)
+    z_next = rng.uniform(-3, 3, (n, length, 2)).astype(np.float32)
+    seg_end = np.zeros((n, length))
+    seg_end[:, -1] = 1
+    buf = fill(
+        low_items(xy, np.zeros((n, length, 2)), np.zeros((n, length)), subgoal, z_next, seg_end), 8
+    )
+    ex = jax.jit(agent.count_visits)(state.explore, buf, jax.random.PRNGKey(1))
+    phi = np.asarray(agent.encode(state.explore.encoder_old, jnp.asarray(xy[:, -1])))
+    counts = np.zeros(agent.config.hess_table)
+    np.add.at(counts, np.asarray(agent.latent_cell(jnp.asarray(phi))), 1)
+    np.testing.assert_array_equal(np.asarray(ex.counts), counts)
+    pot = np.zeros(agent.config.hess_table)
+    gap = np.linalg.norm(z_next[:, -1] - subgoal[:, -1], axis=-1)
+    np.add.at(pot, np.asarray(agent.latent_cell(jnp.asarray(subgoal[:, -1]))), gap)
+    np.testing.assert_allclose(np.asarray(ex.potential_sum), pot, rtol=1e-6)
+    assert float(ex.potential_n.sum()) == n
+    # Hash cells: side 3.0 in latent space, so points 3 apart on one axis differ in cell.
+    c = agent.latent_cell(jnp.array([[0.1, 0.1], [2.9, 2.9], [3.1, 0.1]]))
+    assert int(c[0]) == int(c[1]) != int(c[2])
+
+
+def test_hess_subgoal_is_the_least_visited_candidate_within_reach():
+    agent = make_agent("hess", hess_explore_start=0, hess_potential_start=10**9)
+    state = agent.create(jax.random.PRNGKey(0))
+    ex = state.explore
+    cz = np.asarray(agent.latent(state.encoder_params, ex.candidates))
+    # Spread candidates apart in latent space by choosing states whose latents differ; then
+    # make all but one candidate's cell heavily visited.
+    cands = jnp.asarray(np.random.default_rng(4).uniform(-30, 30, (5, 2)), jnp.float32)
+    cz = agent.latent(state.encoder_params, cands)
+    cells = agent.latent_cell(cz)
+    counts = jnp.zeros(agent.config.hess_table).at[cells].set(100.0).at[cells[2]].set(0.0)
+    state = state.replace(explore=ex.replace(candidates=cands, counts=counts))
+    n = 64
+    z = jnp.broadcast_to(cz[2], (n, 2)) + 0.01
+    carry = agent.init_carry(
+        state, envs.VmapAutoReset(envs.PointEnv()).reset(jax.random.split(jax.random.PRNGKey(0), n))
+    )
+    policy = jnp.full((n, 2), 1.5)
+    a, explored = agent.explore_action(state, carry, z, policy, jax.random.PRNGKey(5), 0)
+    a, explored = np.asarray(a), np.asarray(explored).astype(bool)
+    # Unsuccessful so far: explore with probability σ(1) ≈ 0.73.
+    assert 0.5 < explored.mean() < 0.95
+    np.testing.assert_allclose(
+        a[explored], np.clip(np.asarray(cz[2] - z[explored]), -3, 3), atol=1e-5
+    )
+    np.testing.assert_array_equal(a[~explored], 1.5)
+    # Successful (rate 1): σ(1 − 20) ≈ 0: no exploration.
+    carry = carry.replace(success_rate=jnp.ones(n))
+    _, explored = agent.explore_action(state, carry, z, policy, jax.random.PRNGKey(5), 0)
+    assert float(explored.sum()) == 0.0
+
+
+# --- every method end to end -------------------------------------------------------------
+@pytest.mark.parametrize("method", [m for m in METHODS if m != "hlps"])
+def test_every_hierarchical_method_trains_end_to_end(method, tmp_path):
+    cfg = with_overrides(
+        preset("pointmaze", method),
+        {
+            "seeds": 1,
+            "num_envs": 4,
+            "steps": 400,
+            "eval_every": 400,
+            "eval_episodes": 1,
+            "learning_starts": 200,
+            "batch_size": 16,
+            "env": {"episode_length": 40},
+            "hlps": {
+                "encoder_batch": 8,
+                "high_batch": 8,
+                "high_random_steps": 200,
+                "adjacency_hidden": (16,),
+                "adjacency_cells": 16,
+                "adjacency_origin": -8.0,
+                "hess_table": 256,
+                "hess_candidates": 16,
+                "hess_explore_start": 0,
+                "hess_potential_start": 0,
+                "hess_refresh_every": 100,
+                "low": {"hidden": (16, 16)},
+                "high": {"hidden": (16, 16)},
+            },
+        },
+    )
+    state, rows = train.make_train(cfg)(run_dir=tmp_path / "run", log=lambda *_: None)
+    last = rows[-1]
+    assert last["env_steps"] == 400
+    assert last["updates"] > 0 and np.isfinite(last["low_critic_loss"])
+    assert np.isfinite(last["high_critic_loss"])  # NaN when no high-level update was made
+    learns = method not in ("oracle", "hiro", "hrac")
+    assert (last["repr_loss"] != 0.0) == learns
+    if method == "hiro" or method == "hrac":
+        assert 0.0 <= last["relabel_changed"] <= 1.0
+    if method == "hrac":
+        assert last["adjacency_loss"] > 0
+        assert float(state.seeds.agent.adjacency.visited.sum()) > 1
+    if method == "hess":
+        assert 0.0 < last["explored"] <= 1.0
+        assert float(state.seeds.agent.explore.counts.sum()) > 0
+    if method in ("oracle", "hiro", "hrac"):  # x, y subgoals: z is the true position
+        trace = np.load(sorted((tmp_path / "run" / "latents").glob("*.npz"))[-1])
+        np.testing.assert_allclose(trace["z"], trace["xy"], atol=1e-5)

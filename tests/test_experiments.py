@@ -1,0 +1,147 @@
+"""experiments.paper (the run grids, collection, the command line) and experiments.figures
+(curves, tables, the latent figure and results/README.md) on synthetic CSVs."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from experiments import figures, paper
+
+
+def test_run_grids_match_the_paper():
+    t1 = paper.plan("table1")
+    assert {r.task for r in t1} == {"antmaze", "antpush", "antfall", "antfourrooms"}
+    assert {r.method for r in t1} == {"hlps", "hess", "lesson", "hrac", "td3"}
+    # 4 tasks x 4 variants x 5 methods, minus HRAC's x, y subgoals under image observations.
+    assert len(t1) == 4 * 4 * 5 - 4 * 2
+    assert not [r for r in t1 if r.method == "hrac" and r.overrides["env"]["image"]]
+    assert all(r.overrides["env"]["xy_noise"] == 0.1 for r in t1)
+    t3 = paper.plan("table3")
+    assert len(t3) == 4 * 7 and {"hiro", "oracle"} <= {r.method for r in t3}
+    assert all(r.overrides["env"]["xy_noise"] == 0.0 for r in t3)
+    noise = paper.plan("noise")
+    assert sorted({r.overrides["env"]["xy_noise"] for r in noise}) == [0.0, 0.1, 0.15]
+    window = paper.plan("window")
+    assert [r.overrides["hlps"]["window"] for r in window] == [3, 5, 10]
+    assert {r.method for r in paper.plan("ablation")} == {"hlps", "hlps_a", "hlps_b"}
+    transfer = paper.plan("transfer")
+    targets = [r for r in transfer if r.init_from]
+    assert [(r.task, r.init_from) for r in targets] == [
+        ("antpush", "antfall-source-hlps"),
+        ("antpush", "antfall-source_image-hlps"),
+    ]
+    # Sources come before the runs that start from them.
+    names = [r.name for r in transfer]
+    assert all(names.index(r.init_from) < names.index(r.name) for r in targets)
+    assert [r.method for r in paper.plan("table3", tasks=("pointmaze",), methods=("hiro",))] == [
+        "hiro"
+    ]
+
+
+def test_command_line_lists_runs_and_rejects_bad_input(capsys):
+    assert paper.main(["ablation", "--tasks", "pointmaze", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("ablation: pointmaze-stochastic-") == 3
+    for argv, msg in [
+        (["table3", "--methods", "ppo", "--dry-run"], "no runs left"),
+        (["table3", "--steps", "0", "--dry-run"], "must be >= 1"),
+        (["ablation", "--set", "hlps.kk=3", "--dry-run"], "kk"),
+        (["transfer", "--tasks", "antfall", "--dry-run"], "SOURCE,TARGET"),
+        (["ablation", "--tasks", "antmase", "--dry-run"], "antmase"),
+    ]:
+        with pytest.raises(SystemExit) as err:
+            paper.main(argv)
+        assert err.value.code == 2
+        assert msg in capsys.readouterr().err
+
+
+def synthetic_rows(experiment="table3", tasks=("antmaze", "antpush"), seeds=3, points=5):
+    rng = np.random.default_rng(0)
+    rows = []
+    methods = ("hlps", "hess", "td3")
+    for task in tasks:
+        for mi, method in enumerate(methods):
+            for seed in range(seeds):
+                for i in range(points):
+                    value = min(1.0, (i / points) * (1 - mi / 3) + 0.05 * rng.random())
+                    rows.append(
+                        {
+                            "experiment": experiment,
+                            "task": task,
+                            "variant": "deterministic",
+                            "method": method,
+                            "env_steps": (i + 1) * 1000,
+                            "seed": seed,
+                            "success_eval_goal": value,
+                        }
+                    )
+    return rows
+
+
+def test_curves_have_one_line_per_method_and_panel(tmp_path):
+    rows = synthetic_rows()
+    fig = figures.plot_curves(rows, "table3", tmp_path / "curves.png")
+    visible = [ax for ax in fig.axes if ax.get_visible() and ax.lines]
+    assert len(visible) == 2 and all(len(ax.lines) == 3 for ax in visible)
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
+    # The band is mean ± t·s.e. over seeds.
+    steps, values = figures.curves_of(rows)[("antmaze", "deterministic")]["hlps"]
+    mean, se, half = figures.mean_ci(values)
+    np.testing.assert_allclose(mean, values.mean(0))
+    np.testing.assert_allclose(se, values.std(0, ddof=1) / np.sqrt(3))
+    np.testing.assert_allclose(half, 4.302652729911275 * se, rtol=1e-6)  # t(0.975, 2)
+    assert list(steps) == [1000, 2000, 3000, 4000, 5000]
+
+
+def test_final_table_puts_the_paper_next_to_ours():
+    rows = synthetic_rows()
+    table = figures.final_table(rows, "table3")
+    lines = table.strip().splitlines()
+    assert lines[0] == "| task | variant | HLPS | HESS | TD3 |"
+    antmaze = next(line for line in lines if line.startswith("| antmaze |"))
+    final = [r["success_eval_goal"] for r in rows if r["task"] == "antmaze"
+             and r["method"] == "hlps" and r["env_steps"] == 5000]  # fmt: skip
+    assert (
+        f"{np.mean(final):.2f} ± {np.std(final, ddof=1) / np.sqrt(3):.2f} (0.96 ± 0.00)" in antmaze
+    )
+
+
+def test_latent_figure_and_results_readme_from_csvs_alone(tmp_path):
+    results = tmp_path / "results"
+    exp = results / "latents"
+    exp.mkdir(parents=True)
+    paper.write_csv(exp / "runs.csv", synthetic_rows("latents", tasks=("antmaze",)))
+    latents = []
+    for stage in (1000, 2000, 3000, 4000, 5000, 6000):
+        for t in range(20):
+            latents.append({"task": "antmaze", "variant": "stochastic", "method": "hlps",
+                            "env_steps": stage, "seed": 0, "t": t, "z0": t, "z1": -t,
+                            "g0": t // 10, "g1": 0, "x": t * 0.1, "y": 0})  # fmt: skip
+    paper.write_csv(exp / "latents.csv", latents)
+    (exp / "manifest.json").write_text(json.dumps({"device": "cpu", "backend": "cpu", "date": "x"}))
+    written = figures.build(results)
+    assert exp / "latents.png" in written and (exp / "latents.png").stat().st_size > 10_000
+    fig = figures.plot_latents(figures.read_csv(exp / "latents.csv"), tmp_path / "l.png")
+    assert len([ax for ax in fig.axes if ax.get_title().endswith("env steps")]) == 4  # stages
+    readme = (results / "README.md").read_text()
+    assert "| [latents](latents/table.md) | 3 | 5,000 | 3 | cpu (cpu) | x |" in readme
+
+
+def test_collect_concatenates_metrics_and_latents(tmp_path):
+    run = paper.plan("ablation", tasks=("pointmaze",))[0]
+    run_dir = tmp_path / "runs" / run.name
+    (run_dir / "latents").mkdir(parents=True)
+    with open(run_dir / "metrics.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_steps", "seed", "success_eval_goal"])
+        w.writerows([[100, 0, 0.5], [200, 0, 0.75]])
+    z = np.arange(12, dtype=np.float32).reshape(3, 2, 2)  # [T, episodes, d]
+    np.savez(run_dir / "latents" / "step000000200_seed0.npz", z=z, subgoal=z + 1, xy=z - 1)
+    n = paper.collect([run], tmp_path / "runs", tmp_path / "out")
+    assert n == 2
+    rows = figures.read_csv(tmp_path / "out" / "runs.csv")
+    assert rows[1]["method"] == "hlps" and rows[1]["success_eval_goal"] == "0.75"
+    lat = figures.read_csv(tmp_path / "out" / "latents.csv")
+    assert len(lat) == 3 and lat[2]["z0"] == "8.0" and lat[2]["g1"] == "10.0"
