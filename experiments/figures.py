@@ -197,7 +197,9 @@ def plot_curves(rows: list[dict], title: str, path: Path, metric: str = METRIC):
         for method, (steps, values) in curves[key].items():
             mean, _, half = mean_ci(values)
             ax.plot(steps, mean, label=f"{LABELS.get(method, method)} ({values.shape[0]})")
-            ax.fill_between(steps, mean - half, mean + half, alpha=0.2)
+            ax.fill_between(
+                steps, np.clip(mean - half, 0, 1), np.clip(mean + half, 0, 1), alpha=0.2
+            )
         ax.set_title(f"{key[0]} · {key[1]}", fontsize=9)
         ax.set_xlabel("env steps")
         ax.set_ylabel(metric.replace("_", " "))
@@ -211,12 +213,17 @@ def plot_curves(rows: list[dict], title: str, path: Path, metric: str = METRIC):
 
 
 def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
-    """The latent-space figure: per training stage (columns, evenly picked among the saved
-    evaluations of seed 0's first eval episode), the latent trajectory coloured red → blue
+    """The latent-space figure of the first run in ``rows`` (its lowest seed): per training
+    stage (columns, evenly picked among the saved evaluations; the first eval-goal episode of
+    each), the latent trajectory coloured red → blue
     over time, subgoals as stars, and the x–y path as a minimap. Returns the figure."""
     plt = _pyplot()
+    first = rows[0]
+    run = (first["task"], first["variant"], first["method"])
     seed = min(int(r["seed"]) for r in rows)
-    rows = [r for r in rows if int(r["seed"]) == seed]
+    rows = [
+        r for r in rows if int(r["seed"]) == seed and (r["task"], r["variant"], r["method"]) == run
+    ]
     stages = sorted({int(r["env_steps"]) for r in rows})
     if len(stages) > max_stages:
         stages = [stages[round(i)] for i in np.linspace(0, len(stages) - 1, max_stages)]
@@ -237,6 +244,7 @@ def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
         inset.set_xticks([])
         inset.set_yticks([])
         inset.set_title("x–y", fontsize=7)
+    fig.suptitle(f"{LABELS.get(run[2], run[2])} latents · {run[0]} · {run[1]} · seed {seed}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

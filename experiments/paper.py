@@ -166,8 +166,8 @@ def _environment() -> dict:
 
 
 def collect(runs: list[Run], runs_dir: Path, out: Path) -> int:
-    """Concatenate each run's ``metrics.csv`` into ``out/runs.csv`` (and its latents into
-    ``out/latents.csv`` for HLPS-family runs that saved any). Returns the number of rows."""
+    """Concatenate each run's ``metrics.csv`` into ``out/runs.csv`` (and, for the ``latents``
+    experiment, its saved latents into ``out/latents.csv``). Returns the number of rows."""
     rows, latents = [], []
     for run in runs:
         path = runs_dir / run.name / "metrics.csv"
@@ -184,7 +184,8 @@ def collect(runs: list[Run], runs_dir: Path, out: Path) -> int:
                         **row,
                     }
                 )
-        latents += latent_rows(run, runs_dir / run.name / "latents")
+        if run.experiment == "latents":
+            latents += latent_rows(run, runs_dir / run.name / "latents")
     out.mkdir(parents=True, exist_ok=True)
     if rows:
         write_csv(out / "runs.csv", rows)
@@ -220,6 +221,14 @@ def latent_rows(run: Run, directory: Path) -> list[dict]:
                 }
             )
     return out
+
+
+def _last_env_steps(run_dir: Path) -> int:
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return 0
+    with open(path) as f:
+        return max((int(float(r["env_steps"])) for r in csv.DictReader(f)), default=0)
 
 
 def parse_sets(items: list[str]) -> dict:
@@ -306,6 +315,8 @@ def main(argv=None) -> int:
 
     from hlps_jax import train
 
+    manifest_path = out / "manifest.json"
+    before = json.loads(manifest_path.read_text()).get("runs", {}) if manifest_path.exists() else {}
     manifest = {
         "experiment": args.experiment,
         "steps": steps,
@@ -316,10 +327,14 @@ def main(argv=None) -> int:
     for run, cfg in zip(runs, configs, strict=True):
         t0 = time.perf_counter()
         print(f"--- {run.name}: {steps} env steps x {args.seeds} seeds", flush=True)
+        finished = _last_env_steps(runs_dir / run.name) >= steps
         train.make_train(cfg)(run_dir=runs_dir / run.name, log=print)
-        manifest["runs"][run.name] = {"wall_s": round(time.perf_counter() - t0, 1)}
+        if finished and run.name in before:  # already complete: keep its first timing
+            manifest["runs"][run.name] = before[run.name]
+        else:
+            manifest["runs"][run.name] = {"wall_s": round(time.perf_counter() - t0, 1)}
         n = collect(runs, runs_dir, out)  # after every run: partial results survive
-        (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        manifest_path.write_text(json.dumps(manifest, indent=2))
     print(f"wrote {n} rows to {out / 'runs.csv'}; make figures draws them")
     return 0
 

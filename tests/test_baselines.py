@@ -181,6 +181,16 @@ def test_hrac_adjacency_marks_cells_within_k_steps_of_one_episode():
     np.testing.assert_array_equal(np.asarray(adj.visited), visited)
 
 
+def test_hrac_pairs_are_drawn_uniformly_from_visited_cells():
+    agent = make_agent("hrac", adjacency_batch=20_000)
+    cells = [3, 17, 50, 63]
+    visited = jnp.zeros(agent.config.adjacency_cells**2).at[jnp.array(cells)].set(1.0)
+    pairs = np.asarray(agent.sample_cell_pairs(visited, jax.random.PRNGKey(0)))
+    values, counts = np.unique(pairs, return_counts=True)
+    assert list(values) == cells
+    np.testing.assert_allclose(counts / pairs.size, 0.25, atol=0.01)
+
+
 def test_adjacency_loss_matches_numpy(rng):
     a, b = rng.normal(size=(2, 32, 5)).astype(np.float32)
     label = rng.integers(0, 2, 32)

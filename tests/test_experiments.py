@@ -130,7 +130,7 @@ def test_latent_figure_and_results_readme_from_csvs_alone(tmp_path):
 
 
 def test_collect_concatenates_metrics_and_latents(tmp_path):
-    run = paper.plan("ablation", tasks=("pointmaze",))[0]
+    run = paper.plan("latents", tasks=("pointmaze",))[0]
     run_dir = tmp_path / "runs" / run.name
     (run_dir / "latents").mkdir(parents=True)
     with open(run_dir / "metrics.csv", "w", newline="") as f:
@@ -143,5 +143,6 @@ def test_collect_concatenates_metrics_and_latents(tmp_path):
     assert n == 2
     rows = figures.read_csv(tmp_path / "out" / "runs.csv")
     assert rows[1]["method"] == "hlps" and rows[1]["success_eval_goal"] == "0.75"
+    assert rows[1]["experiment"] == "latents" and rows[1]["variant"] == "stochastic"
     lat = figures.read_csv(tmp_path / "out" / "latents.csv")
     assert len(lat) == 3 and lat[2]["z0"] == "8.0" and lat[2]["g1"] == "10.0"

@@ -889,11 +889,18 @@ class HLPSAgent:
         visited = adjacency.visited.at[cells[:, 0]].set(1.0)
         return adjacency.replace(adjacent=adjacent, visited=visited)
 
+    def sample_cell_pairs(self, visited: jax.Array, key) -> jax.Array:
+        """``[2, adjacency_batch]`` cell indices drawn uniformly from the visited cells, by
+        inverse-CDF sampling: O(log C²) per draw (a categorical draws a Gumbel per cell and
+        draw, which made HRAC 8 × slower than the other methods on the CPU)."""
+        cdf = jnp.cumsum(visited)
+        u = jax.random.uniform(key, (2, self.config.adjacency_batch)) * cdf[-1]
+        return jnp.minimum(jnp.searchsorted(cdf, u, side="right"), cdf.shape[0] - 1)
+
     def adjacency_batch_loss(self, params, adjacency: AdjacencyState, key) -> jax.Array:
         """HRAC's contrastive loss on ``adjacency_batch`` pairs of visited cells (a cell is
         adjacent to itself)."""
-        logits = jnp.where(adjacency.visited > 0, 0.0, -jnp.inf)
-        pairs = jax.random.categorical(key, logits, shape=(2, self.config.adjacency_batch))
+        pairs = self.sample_cell_pairs(adjacency.visited, key)
         label = jnp.maximum(adjacency.adjacent[pairs[0], pairs[1]], pairs[0] == pairs[1])
         psi = self.adjacency_net.apply(params, self.cell_centre(pairs))
         return adjacency_loss(psi[0], psi[1], label)
