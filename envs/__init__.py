@@ -1,7 +1,8 @@
 """MJX Ant task suite: ``antmaze``, ``antmaze_large``, ``antpush``, ``antfall``,
 ``antfourrooms`` (and ``ant``, the plain ant with no maze, a throughput ceiling), plus two
 point masses with no physics engine for fast learning checks: ``point`` (an open square) and
-``pointmaze`` (the U-maze of ``antmaze``: same layout, goals, success radius and rewards).
+``pointmaze`` (the U-maze of ``antmaze``: same layout, goals, success radius and rewards),
+and the PETS 7-DOF arm tasks ``reacher7dof`` and ``pusher7dof`` (:mod:`envs.arm7dof`).
 
 >>> import envs
 >>> env = envs.make("antmaze", reward="dense", xy_noise=0.1)
@@ -14,6 +15,7 @@ import dataclasses
 import inspect
 
 from envs.ant import Physics
+from envs.arm7dof import Arm7DofEnv
 from envs.maze_env import AntMazeEnv
 from envs.point import PointEnv
 from envs.pointmaze import PointMazeEnv
@@ -22,6 +24,7 @@ from envs.wrappers import VmapAutoReset
 
 __all__ = [
     "AntMazeEnv",
+    "Arm7DofEnv",
     "Physics",
     "PointEnv",
     "PointMazeEnv",
@@ -42,14 +45,18 @@ _POINT_TASKS = {
     "point": (PointEnv, _POINT_OPTIONS),
     "pointmaze": (PointMazeEnv, (*_POINT_OPTIONS, "max_step")),
 }
+_ARM_OPTIONS = tuple(
+    p for p in inspect.signature(Arm7DofEnv.__init__).parameters if p not in ("self", "task")
+)
+_ARM_TASKS = {"reacher7dof": "reacher", "pusher7dof": "pusher"}
 
 
 def names() -> list[str]:
     """The task names :func:`make` accepts."""
-    return [*TASKS, *_POINT_TASKS]
+    return [*TASKS, *_POINT_TASKS, *_ARM_TASKS]
 
 
-def make(name: str, **options) -> AntMazeEnv | PointEnv | PointMazeEnv:
+def make(name: str, **options) -> AntMazeEnv | PointEnv | PointMazeEnv | Arm7DofEnv:
     """Build a task by name.
 
     Options: ``reward`` ("dense" | "sparse"), ``xy_noise`` (σ ≥ 0), ``random_start``,
@@ -57,7 +64,9 @@ def make(name: str, **options) -> AntMazeEnv | PointEnv | PointMazeEnv:
     ``timestep``, ``frame_skip``, ``solver_iterations``, ``ls_iterations``, ``wall_contacts``,
     ``max_geom_pairs``), or ``physics=Physics(...)``. ``point`` and ``pointmaze`` take
     ``reward``, ``xy_noise``, ``random_start`` and ``episode_length``; ``pointmaze`` also
-    ``max_step``.
+    ``max_step``. ``reacher7dof`` and ``pusher7dof`` take ``reward`` (default "sparse"),
+    ``episode_length``, ``integrator``, ``timestep``, ``frame_skip`` and
+    ``solver_iterations``.
     """
     if name not in names():
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(names())}")
@@ -67,6 +76,13 @@ def make(name: str, **options) -> AntMazeEnv | PointEnv | PointMazeEnv:
         if unknown:
             raise ValueError(f"unknown option(s) {unknown} for {name!r}; valid: {', '.join(valid)}")
         return cls(**options)
+    if name in _ARM_TASKS:
+        unknown = sorted(set(options) - set(_ARM_OPTIONS))
+        if unknown:
+            raise ValueError(
+                f"unknown option(s) {unknown} for {name!r}; valid: {', '.join(_ARM_OPTIONS)}"
+            )
+        return Arm7DofEnv(_ARM_TASKS[name], **options)
     allowed = set(_ENV_OPTIONS) | set(_PHYSICS_FIELDS) | {"physics"}
     unknown = sorted(set(options) - allowed)
     if unknown:

@@ -36,9 +36,12 @@ def rollout_fn(env, steps: int):
 
 def measure(env, n: int, steps: int, repeats: int) -> dict:
     wrapped, run = rollout_fn(env, steps)
-    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), n))
+    # The 7-DOF arms need XLA options on the CPU (envs/arm7dof.py).
+    opts = getattr(env, "cpu_compiler_options", None) if jax.default_backend() == "cpu" else None
+    reset = jax.jit(wrapped.reset, compiler_options=opts)
+    state = reset(jax.random.split(jax.random.PRNGKey(0), n))
     start = time.perf_counter()
-    compiled = jax.jit(run).lower(state, jax.random.PRNGKey(1)).compile()
+    compiled = jax.jit(run, compiler_options=opts).lower(state, jax.random.PRNGKey(1)).compile()
     compile_s = time.perf_counter() - start
     state, _ = compiled(state, jax.random.PRNGKey(1))
     jax.block_until_ready(state)

@@ -43,8 +43,9 @@ LABELS = {
     "sac": "SAC",
 }
 
-# The paper's final success rates (mean, s.e.): Table 1 (10 M steps, σ = 0.1) and Table 3
-# (5 M steps, deterministic), keyed by (experiment, task, variant, method).
+# The paper's final success rates (mean, s.e.): Table 1 (10 M steps, σ = 0.1), Table 2 (the
+# 7-DOF arms, 5 M, sparse) and Table 3 (5 M steps, deterministic), keyed by
+# (experiment, task, variant, method).
 _T1_METHODS = ("hlps", "hess", "lesson", "hrac")  # TD3: 0.00 ± 0.00 everywhere
 _T1 = {  # per task: dense, sparse, dense with image, sparse with image; (mean, s.e.) pairs
     "antmaze": [
@@ -91,6 +92,10 @@ def paper_numbers() -> dict:
             for i, method in enumerate(_T1_METHODS):
                 out[("table1", task, variant, method)] = (row[2 * i], row[2 * i + 1])
             out[("table1", task, variant, "td3")] = (0.0, 0.0)
+    for task, row in (("reacher7dof", (0.62, 0.03, 0.48, 0.13, 0.06, 0.04)),
+                      ("pusher7dof", (0.54, 0.11, 0.21, 0.10, 0.01, 0.01))):  # fmt: skip
+        for i, method in enumerate(("hlps", "hess", "lesson")):
+            out[("table2", task, "sparse", method)] = (row[2 * i], row[2 * i + 1])
     for method, row in _T3.items():
         for i, task in enumerate(("antmaze", "antmaze_large", "antpush", "antfall")):
             out[("table3", task, "deterministic", method)] = (row[2 * i], row[2 * i + 1])

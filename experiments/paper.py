@@ -10,6 +10,8 @@ Experiments (paper §5; budgets are the paper's, ``--steps`` overrides):
 - ``table1``: stochastic (σ = 0.1) Ant Maze / Push / Fall / FourRooms × dense/sparse ×
   with/without image; HLPS, HESS, LESSON, HRAC, TD3; 10 M steps. HRAC's x, y subgoals are
   hidden by the image variants (x, y zeroed), so those cells are not run.
+- ``table2``: the 7-DOF Reacher and Pusher (sparse reward, success at the final step); HLPS,
+  HESS, LESSON; 5 M.
 - ``table3``: deterministic (σ = 0) Ant Maze, Maze-Large, Push, Fall; adds HIRO and Oracle; 5 M.
 - ``noise``: σ ∈ {0, 0.1, 0.15} on Ant Maze; HLPS, HESS, LESSON; 5 M.
 - ``window``: HLPS with T ∈ {3, 5, 10} on Ant Maze; 10 M.
@@ -90,6 +92,10 @@ def plan(experiment: str, tasks=None, methods=None) -> list[Run]:
         for task in tasks or TABLE3_TASKS:
             for method in ("hlps", "hess", "lesson", "hrac", "hiro", "oracle", "td3"):
                 add(task, "deterministic", method, {"env": {"xy_noise": 0.0}})
+    elif experiment == "table2":
+        for task in tasks or ("reacher7dof", "pusher7dof"):
+            for method in ("hlps", "hess", "lesson"):
+                add(task, "sparse", method, {"env": {"reward": "sparse"}})
     elif experiment == "noise":
         for task in tasks or ("antmaze",):
             for sigma in (0.0, 0.1, 0.15):
@@ -124,6 +130,7 @@ def plan(experiment: str, tasks=None, methods=None) -> list[Run]:
 EXPERIMENTS = {
     "table1": 10_000_000,
     "table3": 5_000_000,
+    "table2": 5_000_000,
     "noise": 5_000_000,
     "window": 10_000_000,
     "ablation": 5_000_000,

@@ -30,6 +30,8 @@ AGENTS = (*HIERARCHICAL, "sac", "td3")
 
 
 NO_IMAGE_TASKS = ("point", "pointmaze")  # point masses: no top-down view
+# The 7-DOF arms (issue #7): no x, y noise, random starts or top-down view; sparse reward.
+ARM_TASKS = ("reacher7dof", "pusher7dof")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +45,11 @@ class EnvConfig:
     episode_length: int = 0  # 0: the task's own (500; FourRooms 1000)
 
     def options(self, task: str) -> dict:
+        if task in ARM_TASKS:
+            opts = {"reward": self.reward}
+            if self.episode_length:
+                opts["episode_length"] = self.episode_length
+            return opts
         opts = {"reward": self.reward, "xy_noise": self.xy_noise, "random_start": self.random_start}
         if task not in NO_IMAGE_TASKS:
             opts["image"] = self.image
@@ -137,9 +144,14 @@ class TrainConfig:
                 f"batch_size {self.batch_size} is larger than buffer_size {self.buffer_size}; "
                 "allowed: batch_size <= buffer_size"
             )
-        if self.task in NO_IMAGE_TASKS and self.env.image:
+        if self.task in (*NO_IMAGE_TASKS, *ARM_TASKS) and self.env.image:
             raise ValueError(
                 f"env.image: the {self.task} task has no top-down view; allowed: false"
+            )
+        if self.task in ARM_TASKS and (self.env.xy_noise != 0.1 or not self.env.random_start):
+            raise ValueError(
+                f"env.xy_noise/env.random_start do not apply to {self.task} (its randomisation "
+                "is the task's own); allowed: leave them at their defaults"
             )
         if self.env.reward not in ("dense", "sparse"):
             raise ValueError(f"env.reward {self.env.reward!r}; allowed: dense, sparse")
@@ -271,6 +283,10 @@ PRESETS: dict[str, dict] = {
 # step (the paper's Algorithm 1; the official DDPG low level did 0.4).
 for _task in ("antmaze", "antmaze_large", "antpush", "antfall"):
     PRESETS.setdefault(_task, {})
+# The 7-DOF arms (paper Table 2): sparse reward, 100-step episodes, the HLPS defaults
+# otherwise (k = 50 < 100; the same for HESS and LESSON, which share the agent), 5 M steps.
+for _task in ARM_TASKS:
+    PRESETS[_task] = {"steps": 5_000_000, "env": {"reward": "sparse"}}
 
 
 # Per-agent presets, applied after the defaults and before the task preset.

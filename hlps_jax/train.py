@@ -117,10 +117,13 @@ class Programs:
         self.env = env if env is not None else make_env(config)
         self.agent = agent if agent is not None else make_agent(config, self.env)
         self.wrapped = envs.VmapAutoReset(self.env)
-        self.init = jax.jit(self._init)
-        self.interval = jax.jit(self._interval, donate_argnums=0)
-        self.interval_full = jax.jit(self._interval_full, donate_argnums=0)
-        self.evaluate = jax.jit(self._evaluate)
+        # Envs whose programs need XLA options on the CPU (the 7-DOF arms) say so.
+        opts = getattr(self.env, "cpu_compiler_options", None)
+        opts = opts if jax.default_backend() == "cpu" else None
+        self.init = jax.jit(self._init, compiler_options=opts)
+        self.interval = jax.jit(self._interval, donate_argnums=0, compiler_options=opts)
+        self.interval_full = jax.jit(self._interval_full, donate_argnums=0, compiler_options=opts)
+        self.evaluate = jax.jit(self._evaluate, compiler_options=opts)
         self._full = self._partial = self._evaluate_compiled = None
 
     def compiled(self, state: TrainState):

@@ -205,3 +205,14 @@ def test_batch_size_equal_to_buffer_is_allowed():
 
 def test_buffer_of_exactly_two_steps_per_env_is_allowed():
     assert parse("--num-envs 16 --buffer-size 32 --batch-size 8").capacity_per_env == 2
+
+
+def test_arm_tasks_take_only_their_own_env_options():
+    from hlps_jax.config import preset, with_overrides
+
+    cfg = preset("reacher7dof", "hlps")
+    assert cfg.env.reward == "sparse" and cfg.steps == 5_000_000
+    assert cfg.env.options("reacher7dof") == {"reward": "sparse"}
+    for bad in ({"image": True}, {"xy_noise": 0.0}):
+        with pytest.raises(ValueError, match="reacher7dof"):
+            with_overrides(cfg, {"env": bad}).validate()

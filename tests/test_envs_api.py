@@ -21,6 +21,8 @@ def test_names_and_make():
         "ant",
         "point",
         "pointmaze",
+        "reacher7dof",
+        "pusher7dof",
     ]
     env = envs.make("antpush", reward="sparse", xy_noise=0.0, solver_iterations=2)
     assert isinstance(env, Env) and env.backend == "mjx"

@@ -23,6 +23,11 @@ def test_run_grids_match_the_paper():
     assert all(r.overrides["env"]["xy_noise"] == 0.0 for r in t3)
     noise = paper.plan("noise")
     assert sorted({r.overrides["env"]["xy_noise"] for r in noise}) == [0.0, 0.1, 0.15]
+    t2 = paper.plan("table2")
+    assert [(r.task, r.method) for r in t2][:3] == [
+        ("reacher7dof", m) for m in ("hlps", "hess", "lesson")
+    ]
+    assert len(t2) == 6 and all(r.overrides["env"]["reward"] == "sparse" for r in t2)
     window = paper.plan("window")
     assert [r.overrides["hlps"]["window"] for r in window] == [3, 5, 10]
     assert {r.method for r in paper.plan("ablation")} == {"hlps", "hlps_a", "hlps_b"}
