@@ -33,6 +33,9 @@ from mujoco import mjx
 from envs.maze_env import check_task_options
 
 SUCCESS_RADIUS = 0.25
+# PETS' cylinder density; so light (1.3e-8 kg) that MuJoCo 3 makes its contact with the fork
+# extremely soft and the cylinder barely moves when pushed (docs/arm7dof.md).
+PUSHER_OBJECT_DENSITY = 1e-5
 EPISODE_LENGTH = 100
 # XLA's CPU fusion emitters recompute the chained body transforms of this 7-level tree
 # exponentially (a 16-env step takes ~1.6 s instead of ~3 ms on 2 cores). On the CPU, compile
@@ -148,12 +151,15 @@ def arm_xml(
     integrator: str | None = None,
     timestep: float | None = None,
     solver_iterations: int | None = None,
+    object_density: float | None = None,
 ) -> str:
-    """The MJCF of ``task`` ("reacher" or "pusher"); ``None`` keeps the faithful setting.
+    """The MJCF of ``task`` ("reacher" or "pusher"); ``None`` keeps the faithful setting
+    (``object_density``: the pusher's cylinder, PETS 1e-5).
 
     One body per joint (7 levels): PETS' jointless bodies at the same frame (upper arm,
     forearm, palm, fingers, ``tips_arm``) are merged into their parents, which leaves the
     rigid-body dynamics unchanged and keeps MJX's tree scans shallow (see docs/arm7dof.md)."""
+    rho = PUSHER_OBJECT_DENSITY if object_density is None else float(object_density)
     spec = ARMS[task]
     d_int, d_dt, _, d_iter = spec["physics"]
     integrator = INTEGRATORS[integrator or d_int]
@@ -200,8 +206,8 @@ def arm_xml(
             '<geom name="table" type="plane" pos="0 0.5 -0.325" size="1 1 0.1" '
             'contype="1" conaffinity="1" rgba="0.5 0.5 0.5 1"/>'
             f'<body name="object" pos="{_f(*PUSHER_OBJECT_HOME)}">'
-            '<geom type="sphere" size="0.05" density="0.00001" rgba="1 1 1 0"/>'
-            '<geom name="object" type="cylinder" size="0.05 0.05" density="0.00001" '
+            f'<geom type="sphere" size="0.05" density="{rho:g}" rgba="1 1 1 0"/>'
+            f'<geom name="object" type="cylinder" size="0.05 0.05" density="{rho:g}" '
             'contype="1" conaffinity="0" rgba="1 1 1 1"/>'
             '<joint name="obj_slidey" type="slide" axis="0 1 0" limited="false" damping="0.5"/>'
             '<joint name="obj_slidex" type="slide" axis="1 0 0" limited="false" damping="0.5"/>'
@@ -268,6 +274,8 @@ class Arm7DofEnv(Env):
       episode_length: the time limit in control steps (default 100, the paper's horizon).
       integrator, timestep, frame_skip, solver_iterations: physics settings; ``None`` keeps
         the faithful PETS value (reacher: RK4, 0.01, 2, 20; pusher: Euler, 0.01, 4, 20).
+      object_density: the pusher's cylinder density (``None``: PETS' 1e-5, which barely moves
+        under MuJoCo 3; e.g. 50 gives a 0.04 kg cylinder that the fork pushes).
     """
 
     # Programs that step this env on the CPU compile with these options (see above).
@@ -282,6 +290,7 @@ class Arm7DofEnv(Env):
         timestep: float | None = None,
         frame_skip: int | None = None,
         solver_iterations: int | None = None,
+        object_density: float | None = None,
     ):
         if task not in ARMS:
             raise ValueError(f"task {task!r}: allowed {tuple(ARMS)}")
@@ -298,7 +307,11 @@ class Arm7DofEnv(Env):
         self._episode_length = int(episode_length or EPISODE_LENGTH)
         self.frame_skip = int(frame_skip or ARMS[task]["physics"][2])
         self.success_radius = SUCCESS_RADIUS
-        self.xml = arm_xml(task, integrator, timestep, solver_iterations)
+        if object_density is not None and not (task == "pusher" and object_density > 0):
+            raise ValueError(
+                f"object_density {object_density}: only the pusher has an object; allowed > 0"
+            )
+        self.xml = arm_xml(task, integrator, timestep, solver_iterations, object_density)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data_template = mjx.make_data(self.mjx_model)

@@ -332,3 +332,24 @@ def test_unknown_and_bad_options_raise_naming_the_valid_ones():
         envs.make("reacher7dof", frame_skip=0)
     with pytest.raises(ValueError, match="episode_length must be >= 1"):
         envs.make("reacher7dof", episode_length=0)
+
+
+def test_object_density_option_makes_the_pusher_cylinder_pushable():
+    """C engine, 1 s with the fork pressed 5 mm into the cylinder, arm at rest: PETS' density
+    (1e-5) leaves it in place under MuJoCo 3, a 0.07 kg cylinder (density 50) is pushed away."""
+    moved = {}
+    for rho in (None, 50.0):
+        m = mujoco.MjModel.from_xml_string(arm_xml("pusher", object_density=rho))
+        d = mujoco.MjData(m)
+        d.qpos[:7] = [0, 0.3913, 0, 0, 0, -0.3913, 0]
+        d.qpos[7:9] = [-0.55, 0.7665 + 0.065 - 0.45]
+        mujoco.mj_forward(m, d)
+        start = d.qpos[7:9].copy()
+        for _ in range(100):
+            mujoco.mj_step(m, d)
+        moved[rho] = float(np.linalg.norm(d.qpos[7:9] - start))
+    assert moved[None] < 1e-3 and moved[50.0] > 2e-2, moved
+    m = envs.make("pusher7dof", object_density=50.0).mj_model
+    assert m.body_mass[m.body("object").id] > 0.01
+    with pytest.raises(ValueError, match="only the pusher"):
+        envs.make("reacher7dof", object_density=50.0)
