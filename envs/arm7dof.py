@@ -38,7 +38,7 @@ SUCCESS_RADIUS = 0.25
 PUSHER_OBJECT_DENSITY = 1e-5
 EPISODE_LENGTH = 100
 # XLA's CPU fusion emitters recompute the chained body transforms of this 7-level tree
-# exponentially (a 16-env step takes ~1.6 s instead of ~3 ms on 2 cores). On the CPU, compile
+# exponentially (160-360 x slower at 16 envs: BENCHMARKS.md, "The 7-DOF arms"). On the CPU, compile
 # programs that step these envs with ``jax.jit(f, compiler_options=CPU_COMPILER_OPTIONS)`` or
 # run with ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=false`` (GPU builds: not measured).
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}

@@ -34,10 +34,12 @@ def rollout_fn(env, steps: int):
     return wrapped, run
 
 
-def measure(env, n: int, steps: int, repeats: int) -> dict:
+def measure(env, n: int, steps: int, repeats: int, env_compiler_options: bool = True) -> dict:
     wrapped, run = rollout_fn(env, steps)
-    # The 7-DOF arms need XLA options on the CPU (envs/arm7dof.py).
-    opts = getattr(env, "cpu_compiler_options", None) if jax.default_backend() == "cpu" else None
+    # The 7-DOF arms need XLA options on the CPU (envs/arm7dof.py); --xla-default leaves
+    # them out, to measure what they buy.
+    cpu = jax.default_backend() == "cpu"
+    opts = getattr(env, "cpu_compiler_options", None) if cpu and env_compiler_options else None
     reset = jax.jit(wrapped.reset, compiler_options=opts)
     state = reset(jax.random.split(jax.random.PRNGKey(0), n))
     start = time.perf_counter()
@@ -68,6 +70,11 @@ def main(argv=None) -> None:
     parser.add_argument("--option", action="append", default=[], help="env option k=v (repeatable)")
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
+    parser.add_argument(
+        "--xla-default",
+        action="store_true",
+        help="compile without the XLA options an env asks for on the CPU (the 7-DOF arms)",
+    )
     args = parser.parse_args(argv)
     gpu = jax.default_backend() != "cpu"
     ns = [int(x) for x in (args.envs or ("1,64,1024,4096" if gpu else "1,64,256")).split(",")]
@@ -99,7 +106,9 @@ def main(argv=None) -> None:
         ceiling = measure(envs.make("ant", **options), n, args.steps, args.repeats)
         rows.append({"task": "ant (ceiling)", "n": n, **ceiling, "ratio": 1.0})
         for t in tasks:
-            res = measure(envs.make(t, **options), n, args.steps, args.repeats)
+            res = measure(
+                envs.make(t, **options), n, args.steps, args.repeats, not args.xla_default
+            )
             rows.append(
                 {"task": t, "n": n, **res, "ratio": res["steps_per_s"] / ceiling["steps_per_s"]}
             )

@@ -10,14 +10,13 @@ anyone can run on a CPU, not a timed test.
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 import time
 
 import numpy as np
 
 from hlps_jax import train
-from hlps_jax.config import preset, with_overrides
+from hlps_jax.config import preset, set_overrides, with_overrides
 
 
 def main(argv=None) -> int:
@@ -38,19 +37,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     config = with_overrides(preset(args.task, args.agent), {"seeds": args.seeds, "seed": args.seed})
     for item in args.set:
-        name, _, text = item.partition("=")
         try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            value = text
-        node: dict = {}
-        tree = node
-        *parents, leaf = name.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-        try:
-            config = with_overrides(config, tree)
+            config = with_overrides(config, set_overrides([item]))
+        except ValueError as err:
+            parser.error(str(err))
         except (AttributeError, TypeError) as err:
             parser.error(f"--set {item}: no such config field ({err})")
     if args.steps is not None:

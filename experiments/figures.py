@@ -278,10 +278,13 @@ def build(results: Path) -> list[Path]:
         steps = max(int(float(r["env_steps"])) for r in rows)
         seeds = len({r["seed"] for r in rows})
         runs = len({(r["task"], r["variant"], r["method"]) for r in rows})
+        env = manifest.get("environment", manifest)  # older manifests: flat keys
+        device = env.get("device_kind", env.get("device", "?"))
+        backend = env.get("platform", env.get("backend", "?"))
+        date = str(env.get("timestamp", env.get("date", "?")))[:10]
         summary.append(
             f"| [{experiment}]({experiment}/table.md) | {runs} | {steps:,} | {seeds} | "
-            f"{manifest.get('device', '?')} ({manifest.get('backend', '?')}) | "
-            f"{manifest.get('date', '?')} |"
+            f"{device} ({backend}) | {date} |"
         )
     readme = results / "README.md"
     readme.write_text(README_HEAD + "\n".join(summary) + "\n" + README_TAIL)

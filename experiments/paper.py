@@ -33,7 +33,6 @@ time per run), and for ``latents`` also ``latents.csv``. ``make figures``
 from __future__ import annotations
 
 import argparse
-import ast
 import csv
 import dataclasses
 import json
@@ -161,17 +160,6 @@ def make_config(run: Run, steps: int, seeds: int, runs_dir: Path, extra: dict):
     return with_overrides(cfg, extra)
 
 
-def _environment() -> dict:
-    import jax
-
-    return {
-        "device": str(jax.devices()[0].device_kind),
-        "backend": jax.default_backend(),
-        "jax": jax.__version__,
-        "date": time.strftime("%Y-%m-%d"),
-    }
-
-
 def collect(runs: list[Run], runs_dir: Path, out: Path) -> int:
     """Concatenate each run's ``metrics.csv`` into ``out/runs.csv`` (and, for the ``latents``
     experiment, its saved latents into ``out/latents.csv``). Returns the number of rows."""
@@ -238,25 +226,6 @@ def _last_env_steps(run_dir: Path) -> int:
         return max((int(float(r["env_steps"])) for r in csv.DictReader(f)), default=0)
 
 
-def parse_sets(items: list[str]) -> dict:
-    """``["hlps.k=5", "num_envs=64"]`` → nested overrides (values as Python literals)."""
-    tree: dict = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        if not sep or not name:
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            value = text
-        node = tree
-        *parents, leaf = name.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-    return tree
-
-
 def write_csv(path: Path, rows: list[dict]) -> None:
     columns = list(dict.fromkeys(k for row in rows for k in row))
     tmp = path.with_suffix(".tmp")
@@ -295,7 +264,9 @@ def main(argv=None) -> int:
         parser.error("transfer --tasks takes SOURCE,TARGET")
     methods = tuple(args.methods.split(",")) if args.methods else None
     try:
-        extra = parse_sets(args.set)
+        from hlps_jax.config import set_overrides
+
+        extra = set_overrides(args.set)
         runs = plan(args.experiment, tasks, methods)
     except ValueError as err:
         parser.error(str(err))
@@ -320,6 +291,7 @@ def main(argv=None) -> int:
     if args.dry_run:
         return 0
 
+    from experiments import benchlib
     from hlps_jax import train
 
     manifest_path = out / "manifest.json"
@@ -328,7 +300,7 @@ def main(argv=None) -> int:
         "experiment": args.experiment,
         "steps": steps,
         "seeds": args.seeds,
-        **_environment(),
+        "environment": benchlib.environment(),  # device, versions, flags, commit, time
         "runs": {},
     }
     for run, cfg in zip(runs, configs, strict=True):

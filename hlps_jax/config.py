@@ -148,7 +148,10 @@ class TrainConfig:
             raise ValueError(
                 f"env.image: the {self.task} task has no top-down view; allowed: false"
             )
-        if self.task in ARM_TASKS and (self.env.xy_noise != 0.1 or not self.env.random_start):
+        defaults = EnvConfig()
+        if self.task in ARM_TASKS and (
+            self.env.xy_noise != defaults.xy_noise or self.env.random_start != defaults.random_start
+        ):
             raise ValueError(
                 f"env.xy_noise/env.random_start do not apply to {self.task} (its randomisation "
                 "is the task's own); allowed: leave them at their defaults"
@@ -302,6 +305,29 @@ def preset(task: str, agent: str) -> TrainConfig:
     """Defaults → agent preset → task preset (→ the ``hlps`` part of the task preset)."""
     config = with_overrides(TrainConfig(task=task, agent=agent), AGENT_PRESETS.get(agent, {}))
     return with_overrides(config, PRESETS.get(task, {}))
+
+
+def set_overrides(items: list[str]) -> dict:
+    """``["hlps.k=5", "num_envs=64"]`` (``--set FIELD=VALUE`` of the experiment scripts) →
+    nested overrides for :func:`with_overrides`; values are Python literals, else strings.
+    ``ValueError`` for an item without ``=``."""
+    import ast
+
+    tree: dict = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        node = tree
+        *parents, leaf = name.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return tree
 
 
 def with_overrides(config, overrides: dict):

@@ -27,6 +27,13 @@ def _check_same_shape(**arrays) -> list[jax.Array]:
     return list(arrays.values())
 
 
+def _weighted_mean(per_sample, weights):
+    if weights is None:
+        return jnp.mean(per_sample)
+    weights = jnp.broadcast_to(jnp.asarray(weights, per_sample.dtype), per_sample.shape)
+    return jnp.sum(weights * per_sample) / jnp.maximum(jnp.sum(weights), 1.0)
+
+
 def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6, weights=None) -> jax.Array:
     """The HLPS objective (Eq. objective), a batch mean of
 
@@ -56,18 +63,7 @@ def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6, weights=None)
     )
     ratio = (safe_norm(f_t - f_t1) + eps) / (safe_norm(f_t - f_tk) + eps)
     margin = safe_norm(z_t - z_t1) - safe_norm(z_t - z_tk)
-    per_sample = ratio * jax.nn.softplus(margin)
-    if weights is None:
-        return jnp.mean(per_sample)
-    weights = jnp.broadcast_to(jnp.asarray(weights, per_sample.dtype), per_sample.shape)
-    return jnp.sum(weights * per_sample) / jnp.maximum(jnp.sum(weights), 1.0)
-
-
-def _weighted_mean(per_sample, weights):
-    if weights is None:
-        return jnp.mean(per_sample)
-    weights = jnp.broadcast_to(jnp.asarray(weights, per_sample.dtype), per_sample.shape)
-    return jnp.sum(weights * per_sample) / jnp.maximum(jnp.sum(weights), 1.0)
+    return _weighted_mean(ratio * jax.nn.softplus(margin), weights)
 
 
 def lesson_terms(phi_t, phi_t1, phi_tk, margin: float = 1.0) -> jax.Array:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import envs
-from hlps_jax import objective, replay, train
+from hlps_jax import objective, replay, sac, train
 from hlps_jax.agents.hlps import (
     METHODS,
     HighItem,
@@ -85,8 +85,6 @@ def hiro():
     offset = np.clip(end - states[:, 0], -3, 3)
     goal = states[:, 0] + offset
     low_obs = np.concatenate([states[:, :k], np.repeat(goal[:, None], k, 1)], -1)
-    from hlps_jax import sac
-
     actions = np.asarray(sac.act(state.low, jnp.asarray(low_obs), jax.random.PRNGKey(1), True))
     actions = np.where(np.arange(k)[None, :, None] < seg_len[:, None, None], actions, 5.0)
     buf = fill(low_items(states, actions, np.zeros((b, k))), capacity=k)
@@ -100,7 +98,7 @@ def hiro():
         seg_start=jnp.zeros(b, jnp.int32),
         seg_len=jnp.asarray(seg_len, jnp.int32),
     )
-    relabel = jax.jit(agent.hiro_relabel, static_argnums=())
+    relabel = jax.jit(agent.hiro_relabel)
     return dict(
         agent=agent,
         state=state,
@@ -121,10 +119,9 @@ def test_hiro_relabel_picks_the_maximum_likelihood_candidate(hiro):
     chosen, changed = h["relabel"](h["state"], h["buf"], env, h["items"], jax.random.PRNGKey(2), 4)
     np.testing.assert_allclose(np.asarray(chosen), h["offset"], atol=1e-6)
     assert float(changed) == 1.0
+
     # Brute force over the stored action, the offset and other points: the offset's
     # log-likelihood (0, exact) beats every other candidate of each segment.
-    from hlps_jax import sac
-
     def score(rel):
         goal = h["states"][:, 0] + rel
         obs = np.concatenate([h["states"][:, :4], np.repeat(goal[:, None], 4, 1)], -1)
@@ -265,7 +262,6 @@ def test_hess_subgoal_is_the_least_visited_candidate_within_reach():
     agent = make_agent("hess", hess_explore_start=0, hess_potential_start=10**9)
     state = agent.create(jax.random.PRNGKey(0))
     ex = state.explore
-    cz = np.asarray(agent.latent(state.encoder_params, ex.candidates))
     # Spread candidates apart in latent space by choosing states whose latents differ; then
     # make all but one candidate's cell heavily visited.
     cands = jnp.asarray(np.random.default_rng(4).uniform(-30, 30, (5, 2)), jnp.float32)

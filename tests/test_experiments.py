@@ -125,13 +125,14 @@ def test_latent_figure_and_results_readme_from_csvs_alone(tmp_path):
                             "env_steps": stage, "seed": 0, "t": t, "z0": t, "z1": -t,
                             "g0": t // 10, "g1": 0, "x": t * 0.1, "y": 0})  # fmt: skip
     paper.write_csv(exp / "latents.csv", latents)
-    (exp / "manifest.json").write_text(json.dumps({"device": "cpu", "backend": "cpu", "date": "x"}))
+    env = {"device_kind": "cpu", "platform": "cpu", "timestamp": "2026-12-13T22:00:00+00:00"}
+    (exp / "manifest.json").write_text(json.dumps({"environment": env}))
     written = figures.build(results)
     assert exp / "latents.png" in written and (exp / "latents.png").stat().st_size > 10_000
     fig = figures.plot_latents(figures.read_csv(exp / "latents.csv"), tmp_path / "l.png")
     assert len([ax for ax in fig.axes if ax.get_title().endswith("env steps")]) == 4  # stages
     readme = (results / "README.md").read_text()
-    assert "| [latents](latents/table.md) | 3 | 5,000 | 3 | cpu (cpu) | x |" in readme
+    assert "| [latents](latents/table.md) | 3 | 5,000 | 3 | cpu (cpu) | 2026-12-13 |" in readme
 
 
 def test_collect_concatenates_metrics_and_latents(tmp_path):

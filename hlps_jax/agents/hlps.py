@@ -593,7 +593,13 @@ class HLPSAgent:
         z = carry.kalman.z_mean
         explored = jnp.zeros_like(carry.explored)
         if cfg.exploration == "hess" and not deterministic:
-            a_high, explored = self.explore_action(state, carry, z, a_high, k_explore, env_steps)
+            # Only where a segment starts (all envs of a seed at once): skipped on the CPU.
+            a_high, explored = branch(
+                jnp.any(new),
+                lambda _: self.explore_action(state, carry, z, a_high, k_explore, env_steps),
+                lambda _: (a_high, explored),
+                None,
+            )
         a_high = jnp.where(new[:, None], a_high, carry.high_action)
         subgoal = jnp.where(
             new[:, None], jnp.clip(z + a_high, -cfg.subgoal_range, cfg.subgoal_range), carry.subgoal
@@ -891,8 +897,8 @@ class HLPSAgent:
 
     def sample_cell_pairs(self, visited: jax.Array, key) -> jax.Array:
         """``[2, adjacency_batch]`` cell indices drawn uniformly from the visited cells, by
-        inverse-CDF sampling: O(log C²) per draw (a categorical draws a Gumbel per cell and
-        draw, which made HRAC 8 × slower than the other methods on the CPU)."""
+        inverse-CDF sampling: O(log C²) per draw (a categorical draws a Gumbel noise per cell
+        and draw, C²·2B random numbers per step)."""
         cdf = jnp.cumsum(visited)
         u = jax.random.uniform(key, (2, self.config.adjacency_batch)) * cdf[-1]
         return jnp.minimum(jnp.searchsorted(cdf, u, side="right"), cdf.shape[0] - 1)
