@@ -20,7 +20,7 @@ from envs.maze_env import AntMazeEnv
 from envs.point import PointEnv
 from envs.pointmaze import PointMazeEnv
 from envs.tasks import TASKS
-from envs.wrappers import VmapAutoReset
+from envs.wrappers import RevealXY, VmapAutoReset
 
 __all__ = [
     "AntMazeEnv",
@@ -28,6 +28,7 @@ __all__ = [
     "Physics",
     "PointEnv",
     "PointMazeEnv",
+    "RevealXY",
     "VmapAutoReset",
     "make",
     "names",

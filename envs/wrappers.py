@@ -67,3 +67,30 @@ class VmapAutoReset(Wrapper):
         new_info = dict(new_info)
         new_info["final_obs"] = stepped.obs
         return stepped.replace(pipeline_state=pipeline_state, obs=obs, info=new_info)
+
+
+class RevealXY(Wrapper):
+    """Writes the robot's true x, y into ``obs[..., :2]``, which the ``image=True`` variants
+    zero, on every state the env returns (``reset``, ``reset_eval``, ``reset_to``, ``step``).
+
+    For agents whose subgoals are x, y (Oracle, HIRO, HRAC): their subgoal bookkeeping needs
+    the position while their policies must not see it, so the trainer pairs this wrapper with
+    ``SACConfig.hidden_inputs = (0, 1)`` for both levels, which zeroes the entries again at
+    every network input; the policies see exactly the image observation.
+    """
+
+    def _reveal(self, state: State) -> State:
+        xy = state.pipeline_state.qpos[..., :2]
+        return state.replace(obs=state.obs.at[..., :2].set(xy))
+
+    def reset(self, rng: jax.Array) -> State:
+        return self._reveal(self.env.reset(rng))
+
+    def reset_eval(self, rng: jax.Array) -> State:
+        return self._reveal(self.env.reset_eval(rng))
+
+    def reset_to(self, rng: jax.Array, start_xy: jax.Array, goal: jax.Array) -> State:
+        return self._reveal(self.env.reset_to(rng, start_xy, goal))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._reveal(self.env.step(state, action))

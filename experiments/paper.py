@@ -8,8 +8,9 @@ the one-jit trainer (seeds vmapped), then collects its metrics into ``results/<e
 Experiments (paper §5; budgets are the paper's, ``--steps`` overrides):
 
 - ``table1``: stochastic (σ = 0.1) Ant Maze / Push / Fall / FourRooms × dense/sparse ×
-  with/without image; HLPS, HESS, LESSON, HRAC, TD3; 10 M steps. HRAC's x, y subgoals are
-  hidden by the image variants (x, y zeroed), so those cells are not run.
+  with/without image; HLPS, HESS, LESSON, HRAC, TD3; 10 M steps. In the image variants
+  HRAC's policies see the image observation (x, y zeroed) while its subgoals and adjacency
+  use the true x, y (``envs.RevealXY``, ``sac.hidden_inputs``).
 - ``table2``: the 7-DOF Reacher and Pusher (sparse reward, success at the final step); HLPS,
   HESS, LESSON; 5 M.
 - ``table3``: deterministic (σ = 0) Ant Maze, Maze-Large, Push, Fall; adds HIRO and Oracle; 5 M.
@@ -44,7 +45,6 @@ import numpy as np
 
 TABLE1_TASKS = ("antmaze", "antpush", "antfall", "antfourrooms")
 TABLE3_TASKS = ("antmaze", "antmaze_large", "antpush", "antfall")
-XY_METHODS = ("oracle", "hiro", "hrac")  # x, y subgoal spaces: no image variants
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,8 +84,6 @@ def plan(experiment: str, tasks=None, methods=None) -> list[Run]:
         for task in tasks or TABLE1_TASKS:
             for variant, ov in _variants_table1():
                 for method in ("hlps", "hess", "lesson", "hrac", "td3"):
-                    if method in XY_METHODS and ov["env"]["image"]:
-                        continue
                     add(task, variant, method, ov)
     elif experiment == "table3":
         for task in tasks or TABLE3_TASKS:

@@ -175,12 +175,6 @@ class TrainConfig:
 
     def _validate_hlps(self) -> None:
         h, n = self.hlps, self.num_envs
-        if h.subgoal_space == "xy" and self.env.image:
-            raise ValueError(
-                f"agent {self.agent!r} uses x, y subgoals, but env.image zeroes x, y in the "
-                "observation; allowed: env.image false, or a learned subgoal space "
-                "(hlps, hlps_a, hlps_b, lesson, hess)"
-            )
         span = h.triplet_window + 1
         if self.capacity_per_env < span:
             raise ValueError(

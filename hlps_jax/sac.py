@@ -39,9 +39,16 @@ class SACConfig:
     init_alpha: float = 1.0
     target_entropy: float | None = None  # None: −action_size (Haarnoja et al., 2018b)
     n_critics: int = 2
+    # Observation entries zeroed at every actor and critic input (the x, y that the image
+    # variants hide from the policies but x, y subgoal methods carry; envs.RevealXY).
+    hidden_inputs: tuple[int, ...] = ()
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first invalid field and what is allowed."""
+        if any(i < 0 for i in self.hidden_inputs):
+            raise ValueError(
+                f"sac.hidden_inputs must be observation indices >= 0, got {self.hidden_inputs}"
+            )
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"sac.hidden must be positive layer widths, got {self.hidden}")
         for name in ("actor_lr", "critic_lr", "alpha_lr"):
@@ -127,10 +134,17 @@ def create(
     )
 
 
+def visible(config: SACConfig, obs: jax.Array) -> jax.Array:
+    """``obs [..., O]`` as the networks see it: ``config.hidden_inputs`` entries zeroed."""
+    if not config.hidden_inputs:
+        return obs
+    return obs.at[..., jnp.asarray(config.hidden_inputs)].set(0.0)
+
+
 def act(state: SACState, obs: jax.Array, key: jax.Array, deterministic: bool = False) -> jax.Array:
     """Actions ``[..., A]`` for ``obs [..., O]``: a sample, or ``scale(tanh(mean))``."""
     actor, _ = _modules(state.config, state.action_low.shape[0])
-    mean, log_std = actor.apply(state.actor_params, obs)
+    mean, log_std = actor.apply(state.actor_params, visible(state.config, obs))
     if deterministic:
         return networks.tanh_gaussian_mode(mean, state.action_low, state.action_high)
     action, _ = networks.tanh_gaussian_sample(
@@ -156,19 +170,20 @@ def update(
     low, high = state.action_low, state.action_high
     k_next, k_pi = jax.random.split(key)
     alpha = jnp.exp(state.log_alpha)
+    obs, next_obs = visible(cfg, batch.obs), visible(cfg, batch.next_obs)
 
     # Soft Bellman target from the target critics: r·scale + γ·discount·(min Q' − α log π').
-    next_mean, next_log_std = actor.apply(state.actor_params, batch.next_obs)
+    next_mean, next_log_std = actor.apply(state.actor_params, next_obs)
     next_action, next_log_prob = networks.tanh_gaussian_sample(
         next_mean, next_log_std, k_next, low, high
     )
-    next_q = jnp.min(critic.apply(state.target_critic_params, batch.next_obs, next_action), axis=0)
+    next_q = jnp.min(critic.apply(state.target_critic_params, next_obs, next_action), axis=0)
     soft_next = next_q - alpha * next_log_prob
     target = cfg.reward_scale * batch.reward + cfg.gamma * batch.discount * soft_next
     target = jax.lax.stop_gradient(target)
 
     def critic_loss_fn(params):
-        q = critic.apply(params, batch.obs, batch.action)  # [n_critics, B]
+        q = critic.apply(params, obs, batch.action)  # [n_critics, B]
         return 0.5 * jnp.sum(jnp.mean((q - target) ** 2, axis=-1)), q
 
     (critic_loss, q), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
@@ -176,9 +191,9 @@ def update(
     critic_params = optax.apply_updates(state.critic_params, updates)
 
     def actor_loss_fn(params):
-        mean, log_std = actor.apply(params, batch.obs)
+        mean, log_std = actor.apply(params, obs)
         action, log_prob = networks.tanh_gaussian_sample(mean, log_std, k_pi, low, high)
-        q_pi = jnp.min(critic.apply(critic_params, batch.obs, action), axis=0)
+        q_pi = jnp.min(critic.apply(critic_params, obs, action), axis=0)
         loss = jnp.mean(alpha * log_prob - q_pi)
         if actor_penalty is not None:
             loss = loss + actor_penalty(batch.obs, action)

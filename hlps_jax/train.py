@@ -34,6 +34,7 @@ import math
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -81,8 +82,16 @@ def make_agent(config: TrainConfig, env) -> FlatAgent | HLPSAgent:
                 f"hlps.k {config.hlps.k} is not shorter than the episode ({env.episode_length} "
                 f"steps); allowed: hlps.k < {env.episode_length}"
             )
+        hlps = config.hlps
+        if reveals_xy(config):
+            hidden = {"hidden_inputs": (0, 1)}
+            hlps = dataclasses.replace(
+                hlps,
+                low=dataclasses.replace(hlps.low, **hidden),
+                high=dataclasses.replace(hlps.high, **hidden),
+            )
         return HLPSAgent.for_env(
-            config.hlps, env, batch_size=config.batch_size, random_steps=config.learning_starts
+            hlps, env, batch_size=config.batch_size, random_steps=config.learning_starts
         )
     return FlatAgent(
         learner=config.agent,
@@ -92,10 +101,19 @@ def make_agent(config: TrainConfig, env) -> FlatAgent | HLPSAgent:
     )
 
 
+def reveals_xy(config: TrainConfig) -> bool:
+    """True for x, y-subgoal methods (Oracle, HIRO, HRAC) on an image variant: the env is
+    wrapped in ``envs.RevealXY`` and both SAC levels hide obs[:2] (``sac.hidden_inputs``)."""
+    return (
+        config.agent in HIERARCHICAL and config.hlps.subgoal_space == "xy" and config.env.image
+    )
+
+
 def make_env(config: TrainConfig):
     import envs
 
-    return envs.make(config.task, **config.env.options(config.task))
+    env = envs.make(config.task, **config.env.options(config.task))
+    return envs.RevealXY(env) if reveals_xy(config) else env
 
 
 class Programs:
@@ -126,21 +144,32 @@ class Programs:
         self.evaluate = jax.jit(self._evaluate, compiler_options=opts)
         self._full = self._partial = self._evaluate_compiled = None
 
-    def compiled(self, state: TrainState):
+    def compiled(self, state: TrainState, partial: bool = False):
         """Ahead-of-time compiled ``(run_interval, evaluate)`` for states like ``state``,
         compiled once per :class:`Programs` and reused by every later call.
 
         ``run_interval(state, n)`` runs a full interval (``n == interval_steps``, the common
         case) as a fixed-length ``scan``, which XLA can schedule without reading a loop bound
         back from the device; any other ``n`` (the last interval of a run, the first after a
-        resume) goes to a ``fori_loop`` program with a traced bound, compiled on first use.
-        Both run the same step function, so the split never changes the result.
+        resume) goes to a ``fori_loop`` program with a traced bound, compiled on first use or
+        here with ``partial=True``. Both run the same step function, so the split never
+        changes the result. The programs are lowered one after the other and compiled in
+        parallel threads (XLA compiles without the GIL; on the GPU compile dominates a
+        short run's wall time).
         """
+        todo = {}
         if self._full is None:
-            self._full = self.interval_full.lower(state).compile()
-            self._evaluate_compiled = self.evaluate.lower(
-                state.seeds.agent, self.eval_key(0)
-            ).compile()
+            todo["_full"] = self.interval_full.lower(state)
+            todo["_evaluate_compiled"] = self.evaluate.lower(state.seeds.agent, self.eval_key(0))
+        if partial and self._partial is None:
+            todo["_partial"] = self.interval.lower(state, jnp.int32(1))
+        if len(todo) > 1:
+            with ThreadPoolExecutor(len(todo)) as pool:
+                done = dict(zip(todo, pool.map(lambda low: low.compile(), todo.values())))
+        else:
+            done = {name: low.compile() for name, low in todo.items()}
+        for name, program in done.items():
+            setattr(self, name, program)
 
         def run_interval(state, n: int):
             if n == self.config.interval_steps:
@@ -424,7 +453,9 @@ def make_train(config: TrainConfig, env=None, agent=None):
                 state = transfer(programs, state, cfg)
                 log(f"encoder, GP layer and low level initialised from {cfg.init_from}")
         step = int(state.step)
-        interval, evaluate = programs.compiled(state)
+        # A partial interval comes at a resume inside an interval or at an uneven end.
+        partial = step % per_interval != 0 or total % per_interval != 0
+        interval, evaluate = programs.compiled(state, partial=partial)
         log(f"compiled in {time.perf_counter() - t_compile:.1f} s")
         one_seed = jax.tree.map(lambda x: x[0], state.seeds)
         # Losses first, so a divergence is reported by the term where it shows first.

@@ -338,3 +338,92 @@ def test_every_hierarchical_method_trains_end_to_end(method, tmp_path):
     if method in ("oracle", "hiro", "hrac"):  # x, y subgoals: z is the true position
         trace = np.load(sorted((tmp_path / "run" / "latents").glob("*.npz"))[-1])
         np.testing.assert_allclose(trace["z"], trace["xy"], atol=1e-5)
+
+
+# --- x, y subgoals on image observations ----------------------------------------------------
+def test_hidden_inputs_make_sac_blind_to_those_entries():
+    cfg = dataclasses.replace(SMALL, hidden_inputs=(0, 1))
+    ones = jnp.ones(2)
+    state = sac.create(jax.random.PRNGKey(0), cfg, 5, -ones, ones)
+    k = jax.random.split(jax.random.PRNGKey(1), 4)
+    obs = jax.random.normal(k[0], (8, 5))
+    moved = obs.at[:, :2].add(jax.random.normal(k[1], (8, 2)) * 5.0)
+    np.testing.assert_array_equal(
+        sac.act(state, obs, k[2], deterministic=True),
+        sac.act(state, moved, k[2], deterministic=True),
+    )
+    # The same update from either batch; without hidden inputs the batches differ.
+    def batch(o):
+        return sac.Transition(o, jnp.zeros((8, 2)), jnp.ones(8), o, jnp.ones(8))
+
+    a, _ = sac.update(state, batch(obs), k[3])
+    b, _ = sac.update(state, batch(moved), k[3])
+    for x, y in zip(jax.tree.leaves(a.actor_params), jax.tree.leaves(b.actor_params)):
+        np.testing.assert_array_equal(x, y)
+    plain = sac.create(jax.random.PRNGKey(0), SMALL, 5, -ones, ones)
+    c = sac.act(plain, obs, k[2], deterministic=True)
+    assert not np.allclose(c, sac.act(plain, moved, k[2], deterministic=True))
+    # The actor penalty (HRAC's constraint) still gets the full observation: with x
+    # negated (invisible to the networks) a dominant penalty ∝ x·a turns the actor's step.
+    def penalty(o, action):
+        return 100.0 * jnp.mean(o[:, 0] * action[:, 0])
+
+    negated = obs.at[:, 0].multiply(-1.0)
+    a, _ = sac.update(state, batch(obs), k[3], actor_penalty=penalty)
+    b, _ = sac.update(state, batch(negated), k[3], actor_penalty=penalty)
+    step_a = jax.tree.map(jnp.subtract, a.actor_params, state.actor_params)
+    step_b = jax.tree.map(jnp.subtract, b.actor_params, state.actor_params)
+    # the output column of the mean of action 0
+    mean0 = lambda p: np.asarray(p["params"]["MLP_0"]["Dense_2"]["kernel"][:, 0])  # noqa: E731
+    assert np.mean(np.sign(mean0(step_a)) != np.sign(mean0(step_b))) > 0.5
+
+
+def test_xy_methods_on_image_tasks_reveal_xy_to_the_agent_only():
+    cfg = with_overrides(preset("antmaze", "oracle"), {"env": {"image": True}})
+    cfg.validate()
+    env = train.make_env(cfg)
+    assert isinstance(env, envs.RevealXY) and env.image
+    agent = train.make_agent(cfg, env)
+    assert agent.config.low.hidden_inputs == (0, 1) == agent.config.high.hidden_inputs
+    # Latent-subgoal methods keep the plain image env and see no hidden inputs.
+    lat = with_overrides(preset("antmaze", "hlps"), {"env": {"image": True}})
+    assert not isinstance(train.make_env(lat), envs.RevealXY)
+    assert train.make_agent(lat, train.make_env(lat)).config.low.hidden_inputs == ()
+
+    inner = env.env
+    state = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    plain = jax.jit(inner.reset)(jax.random.PRNGKey(3))
+    step = jax.jit(env.step)
+    action = jnp.full(env.action_size, 0.5)
+    after = step(state, action)
+    after_plain = jax.jit(inner.step)(plain, action)
+    for s, p in ((state, plain), (after, after_plain)):
+        xy = np.asarray(s.pipeline_state.qpos[:2])
+        assert np.abs(xy).max() > 0.0
+        np.testing.assert_array_equal(np.asarray(s.obs[:2]), xy)  # revealed
+        np.testing.assert_array_equal(np.asarray(p.obs[:2]), 0.0)  # image: zeroed
+        np.testing.assert_array_equal(np.asarray(s.obs[2:]), np.asarray(p.obs[2:]))
+    evaluation = jax.jit(env.reset_eval)(jax.random.PRNGKey(4))
+    np.testing.assert_array_equal(evaluation.obs[:2], evaluation.pipeline_state.qpos[:2])
+
+
+def test_xy_agent_with_hidden_inputs_sets_subgoals_from_the_true_position():
+    hidden = dataclasses.replace(SMALL, hidden_inputs=(0, 1))
+    agent = make_agent("oracle", low=hidden, high=hidden)
+    state = agent.create(jax.random.PRNGKey(0))
+    n = 3
+    obs = jnp.concatenate([jnp.zeros((n, agent.state_size)), jnp.ones((n, 2))], -1)
+    shift = jnp.array([[0.5, -0.25], [1.0, 0.0], [-0.5, 0.75]])
+    moved = obs.at[:, :2].add(shift)
+
+    def act(o):
+        env_state = envs.PointEnv(episode_length=20).reset(jax.random.PRNGKey(0))
+        env_state = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), env_state)
+        env_state = env_state.replace(obs=o)
+        carry = agent.init_carry(state, env_state)
+        return agent.act(state, carry, env_state, jax.random.PRNGKey(1), 0, deterministic=True)
+
+    (a0, c0), (a1, c1) = act(obs), act(moved)
+    np.testing.assert_array_equal(c0.high_action, c1.high_action)  # the policy is blind to x, y
+    np.testing.assert_allclose(c1.subgoal - c0.subgoal, shift, atol=1e-6)  # g = clip(x, y + a)
+    assert a0.shape == a1.shape == (n, agent.action_size)

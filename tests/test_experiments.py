@@ -14,9 +14,9 @@ def test_run_grids_match_the_paper():
     t1 = paper.plan("table1")
     assert {r.task for r in t1} == {"antmaze", "antpush", "antfall", "antfourrooms"}
     assert {r.method for r in t1} == {"hlps", "hess", "lesson", "hrac", "td3"}
-    # 4 tasks x 4 variants x 5 methods, minus HRAC's x, y subgoals under image observations.
-    assert len(t1) == 4 * 4 * 5 - 4 * 2
-    assert not [r for r in t1 if r.method == "hrac" and r.overrides["env"]["image"]]
+    # 4 tasks x 4 variants x 5 methods (HRAC too on the image variants, as in the paper).
+    assert len(t1) == 4 * 4 * 5
+    assert len([r for r in t1 if r.method == "hrac" and r.overrides["env"]["image"]]) == 4 * 2
     assert all(r.overrides["env"]["xy_noise"] == 0.1 for r in t1)
     t3 = paper.plan("table3")
     assert len(t3) == 4 * 7 and {"hiro", "oracle"} <= {r.method for r in t3}

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# GPU command for issue #8: one HLPS learning run (10 seeds vmapped) that fits one <= 9-minute
+# command, compile included, with the GPU preset: N envs per seed, fewer but larger updates at
+# the paper's gradient samples per env step (utd x batch = 1 x 128 low level, 1 x 100 encoder).
+# Highest matmul precision (physics). metrics.csv, config.json, latents and the log come back
+# under $OUT; copy them to results/learning-gpu/<task>/ and run `make figures` here.
+# Usage on the device, from the repo root with .whl carried:
+#   TASK=antmaze NOISE=0.0 STEPS=600064 bash experiments/gpu/run_learning.sh
+source "$(dirname "$0")/common.sh"
+export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
+TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-16}
+run=${TASK}_hlps_gpu
+args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
+      --steps "${STEPS:-600064}" --eval-every "${EVAL:-150000}"
+      --utd "$(python3 -c "print($UPD / $N)")" --batch-size "$((128 * N / UPD))"
+      --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
+      --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir /tmp/runs --run "$run" --quiet)
+echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
+timeout "${TRAIN_TIMEOUT:-520}" python3 -m hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
+echo "train rc=$?"; grep -v -i warp "$OUT/train.log" | tail -15
+mkdir -p "$OUT/$run"
+cp -r /tmp/runs/$run/metrics.csv /tmp/runs/$run/config.json /tmp/runs/$run/latents "$OUT/$run/" 2>/dev/null
+ls -la "$OUT/$run"
