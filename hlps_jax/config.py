@@ -43,12 +43,16 @@ class EnvConfig:
     random_start: bool = True
     image: bool = False
     episode_length: int = 0  # 0: the task's own (500; FourRooms 1000)
+    # pusher7dof only: the cylinder's density; 0: PETS' 1e-5 (docs/arm7dof.md: barely moves)
+    object_density: float = 0.0
 
     def options(self, task: str) -> dict:
         if task in ARM_TASKS:
             opts = {"reward": self.reward}
             if self.episode_length:
                 opts["episode_length"] = self.episode_length
+            if self.object_density:
+                opts["object_density"] = self.object_density
             return opts
         opts = {"reward": self.reward, "xy_noise": self.xy_noise, "random_start": self.random_start}
         if task not in NO_IMAGE_TASKS:
@@ -155,6 +159,13 @@ class TrainConfig:
             raise ValueError(
                 f"env.xy_noise/env.random_start do not apply to {self.task} (its randomisation "
                 "is the task's own); allowed: leave them at their defaults"
+            )
+        if self.env.object_density < 0 or (
+            self.env.object_density and self.task != "pusher7dof"
+        ):
+            raise ValueError(
+                f"env.object_density {self.env.object_density} for {self.task}: only "
+                "pusher7dof has an object; allowed: 0 (the task's own) or > 0 for pusher7dof"
             )
         if self.env.reward not in ("dense", "sparse"):
             raise ValueError(f"env.reward {self.env.reward!r}; allowed: dense, sparse")

@@ -5,13 +5,14 @@ every invalid value."""
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from hlps_jax.config import PRESETS, TrainConfig, changed_fields, parse_args, with_overrides
 from hlps_jax.sac import SACConfig
 from hlps_jax.td3 import TD3Config
 
-TASKS = ("antmaze", "antpush", "point")
+TASKS = ("antmaze", "antpush", "point", "pusher7dof")
 
 
 def parse(flags=""):
@@ -166,6 +167,8 @@ def test_changed_fields_lists_dotted_names_in_field_order():
         ("--num-envs 16 --buffer-size 20 --batch-size 8", "allowed: buffer_size >= 2 * num_envs"),
         ("--env.xy-noise=-0.5", ">= 0"),
         ("--task point --env.image true", "allowed: false"),
+        ("--env.object-density 50", "only pusher7dof has an object"),
+        ("--task pusher7dof --env.object-density=-1", "only pusher7dof has an object"),
         ("--env.random-start maybe", "expected true or false"),
         ("--sac.hidden 64,x", "expected comma-separated integers"),
         ("--utd 0", "> 0"),
@@ -216,3 +219,13 @@ def test_arm_tasks_take_only_their_own_env_options():
     for bad in ({"image": True}, {"xy_noise": 0.0}):
         with pytest.raises(ValueError, match="reacher7dof"):
             with_overrides(cfg, {"env": bad}).validate()
+    # The pusher's cylinder density reaches the env (0 keeps PETS' value).
+    pusher = parse("--task pusher7dof --env.object-density 50")
+    assert pusher.env.options("pusher7dof") == {"reward": "sparse", "object_density": 50.0}
+    assert "object_density" not in preset("pusher7dof", "hlps").env.options("pusher7dof")
+    import envs
+
+    env = envs.make("pusher7dof", **pusher.env.options("pusher7dof"))
+    cyl = env.mj_model.body("object").id
+    pets = envs.make("pusher7dof").mj_model.body_mass[cyl]
+    np.testing.assert_allclose(env.mj_model.body_mass[cyl] / pets, 50.0 / 1e-5, rtol=1e-6)
