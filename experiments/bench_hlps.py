@@ -59,15 +59,16 @@ def measure_trainer(env, task, agent, n, batch, seeds, steps) -> dict:
     t0 = time.perf_counter()
     state = programs.init(jax.random.PRNGKey(0))
     interval, _ = programs.compiled(state)
-    warm = max(steps, cfg.hlps.triplet_window + 2)
-    for _ in range(-(-warm // steps)):
-        state, _ = interval(state, steps)
-    jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    state, sums = interval(state, steps)
-    jax.block_until_ready(sums)
-    dt = time.perf_counter() - t0
+    with benchlib.device_lock():
+        warm = max(steps, cfg.hlps.triplet_window + 2)
+        for _ in range(-(-warm // steps)):
+            state, _ = interval(state, steps)
+        jax.block_until_ready(state)
+        t0 = time.perf_counter()
+        state, sums = interval(state, steps)
+        jax.block_until_ready(sums)
+        dt = time.perf_counter() - t0
     key = "low_critic_loss" if agent == "hlps" else "critic_loss"
     assert np.all(np.isfinite(sums[key])), "non-finite loss in the benchmark"
     assert np.all(sums["updates"] == steps * cfg.updates_per_step), "not all steps updated"
@@ -145,6 +146,9 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", type=int, default=10, help="S for the 1-vs-S seed row")
     parser.add_argument("--seeds-envs", type=int, default=16, help="N for the seed rows")
     parser.add_argument("--no-seed-rows", action="store_true")
+    parser.add_argument(
+        "--only-seed-rows", action="store_true", help="skip the per-N rows (parallel GPU runs)"
+    )
     parser.add_argument("--no-flat", action="store_true")
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
@@ -158,7 +162,7 @@ def main(argv=None) -> None:
 
     env = envs.make(args.task)
     rows, single = [], {}
-    for n in ns:
+    for n in [] if args.only_seed_rows else ns:
         hlps = single[n] = measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
         u = hlps["updates_per_step"]
         low_obs = env.observation_size - env.goal_dim + 2

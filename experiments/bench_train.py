@@ -56,13 +56,14 @@ def measure_ours(env, task, n, batch, updates, seeds, steps) -> dict:
     t0 = time.perf_counter()
     state = programs.init(jax.random.PRNGKey(0))
     interval, _ = programs.compiled(state)
-    state, _ = interval(state, steps)  # warm-up interval, same program
-    jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    state, sums = interval(state, steps)
-    jax.block_until_ready(sums)
-    dt = time.perf_counter() - t0
+    with benchlib.device_lock():
+        state, _ = interval(state, steps)  # warm-up interval, same program
+        jax.block_until_ready(state)
+        t0 = time.perf_counter()
+        state, sums = interval(state, steps)
+        jax.block_until_ready(sums)
+        dt = time.perf_counter() - t0
     assert np.all(np.isfinite(sums["critic_loss"])), "non-finite loss in the benchmark"
     return {"sps": steps * n * seeds / dt, "compile_s": compile_s, "timed_s": dt}
 
@@ -78,6 +79,13 @@ def measure_brax(env, n, batch, updates, steps, episode_length) -> dict:
 
     metrics = []
     t0 = time.perf_counter()
+    with benchlib.device_lock():  # brax compiles inside its train(): held throughout
+        _brax_train(sac_train, sac_networks, env, n, batch, updates, steps, episode_length, metrics)
+    sps = [m["training/sps"] for m in metrics if "training/sps" in m]
+    return {"sps": sps[-1], "all_epochs_sps": sps, "total_s": time.perf_counter() - t0}
+
+
+def _brax_train(sac_train, sac_networks, env, n, batch, updates, steps, episode_length, metrics):
     sac_train.train(
         environment=env,
         num_timesteps=3 * steps * n,  # num_evals=4 → 3 epochs of `steps` training steps
@@ -96,8 +104,6 @@ def measure_brax(env, n, batch, updates, steps, episode_length) -> dict:
         ),
         progress_fn=lambda step, m: metrics.append(m),
     )
-    sps = [m["training/sps"] for m in metrics if "training/sps" in m]
-    return {"sps": sps[-1], "all_epochs_sps": sps, "total_s": time.perf_counter() - t0}
 
 
 def main(argv=None) -> None:
@@ -113,6 +119,9 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds-envs", type=int, default=16, help="N for the seed rows")
     parser.add_argument("--no-brax", action="store_true")
     parser.add_argument("--no-seed-rows", action="store_true", help="skip the 1 vs S seeds row")
+    parser.add_argument(
+        "--only-seed-rows", action="store_true", help="skip the per-N rows (parallel GPU runs)"
+    )
     parser.add_argument("--episode-length", type=int, default=500)
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
@@ -126,7 +135,7 @@ def main(argv=None) -> None:
 
     env = envs.make(args.task, episode_length=args.episode_length)
     rows, single = [], {}
-    for n in ns:
+    for n in [] if args.only_seed_rows else ns:
         ours = single[n] = measure_ours(env, args.task, n, args.batch, args.updates, 1, args.steps)
         row = {
             "what": "1 seed",

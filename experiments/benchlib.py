@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import fcntl
 import json
 import os
 import platform
@@ -19,6 +21,24 @@ import jax
 RESULTS_DIR = Path(__file__).resolve().parent.parent / "results" / "bench"
 
 
+@contextlib.contextmanager
+def device_lock():
+    """Exclusive use of the device for a timed section, when several benchmark processes
+    share one accelerator (``BENCH_LOCK=<file>``, set by ``experiments/gpu/run_rows.sh``):
+    they compile in parallel (compile is host work and dominates GPU benchmark commands) and
+    execute one at a time, so no timing overlaps another process's. A no-op otherwise."""
+    path = os.environ.get("BENCH_LOCK")
+    if not path:
+        yield
+        return
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def time_compiled(fn: Callable, *args, repeats: int = 5) -> dict:
     """Compile ``jax.jit(fn)`` for ``args`` and time it.
 
@@ -28,18 +48,21 @@ def time_compiled(fn: Callable, *args, repeats: int = 5) -> dict:
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - start
-    jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+    with device_lock():
         jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            times.append(time.perf_counter() - start)
+        output = compiled(*args)
+        jax.block_until_ready(output)
     return {
         "compile_s": compile_s,
         "median_s": statistics.median(times),
         "min_s": min(times),
         "repeats": repeats,
-        "output": compiled(*args),
+        "output": output,
     }
 
 
