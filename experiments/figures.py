@@ -106,9 +106,36 @@ PAPER = paper_numbers()
 
 
 # --- data --------------------------------------------------------------------------------
-def read_csv(path: Path) -> list[dict]:
-    with open(path) as f:
-        return list(csv.DictReader(f))
+RUN_COLUMNS = ("task", "variant", "method", "seed", "env_steps", METRIC)
+LATENT_COLUMNS = ("task", "variant", "method", "seed", "env_steps", "t", "z0", "z1", "g0", "g1",
+                  "x", "y")
+
+
+def read_csv(path: Path, required=()) -> list[dict]:
+    """The rows of ``path``; ``ValueError`` naming the file and what is wrong if a required
+    column is missing or a seed/step/time entry is not a number."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        missing = [c for c in required if c not in (reader.fieldnames or ())]
+    if missing:
+        raise ValueError(
+            f"{path}: missing column(s) {', '.join(missing)}; expected the columns that "
+            f"experiments.paper writes ({', '.join(required)})"
+        )
+    for i, row in enumerate(rows, start=2):
+        for col in ("seed", "env_steps", "t"):
+            if col in required and not _is_number(row.get(col)):
+                raise ValueError(f"{path}, line {i}: {col} {row.get(col)!r} is not a number")
+    return rows
+
+
+def _is_number(x) -> bool:
+    try:
+        float(x)
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def _float(x) -> float:
@@ -124,7 +151,7 @@ def curves_of(rows: list[dict], metric: str = METRIC) -> dict:
     table: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(dict)))
     for r in rows:
         key = (r["task"], r["variant"])
-        table[key][r["method"]][int(r["seed"])][int(float(r["env_steps"]))] = _float(r[metric])
+        table[key][r["method"]][int(float(r["seed"]))][int(float(r["env_steps"]))] = _float(r[metric])
     out: dict = {}
     for key, methods in table.items():
         out[key] = {}
@@ -225,16 +252,16 @@ def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
     plt = _pyplot()
     first = rows[0]
     run = (first["task"], first["variant"], first["method"])
-    seed = min(int(r["seed"]) for r in rows)
+    seed = min(int(float(r["seed"])) for r in rows)
     rows = [
-        r for r in rows if int(r["seed"]) == seed and (r["task"], r["variant"], r["method"]) == run
+        r for r in rows if int(float(r["seed"])) == seed and (r["task"], r["variant"], r["method"]) == run
     ]
-    stages = sorted({int(r["env_steps"]) for r in rows})
+    stages = sorted({int(float(r["env_steps"])) for r in rows})
     if len(stages) > max_stages:
         stages = [stages[round(i)] for i in np.linspace(0, len(stages) - 1, max_stages)]
     fig, axes = plt.subplots(1, len(stages), figsize=(4 * len(stages), 4), squeeze=False)
     for ax, stage in zip(axes[0], stages, strict=True):
-        pts = sorted((r for r in rows if int(r["env_steps"]) == stage), key=lambda r: int(r["t"]))
+        pts = sorted((r for r in rows if int(float(r["env_steps"])) == stage), key=lambda r: int(float(r["t"])))
         z = np.array([[_float(r["z0"]), _float(r["z1"])] for r in pts])
         g = np.array([[_float(r["g0"]), _float(r["g1"])] for r in pts])
         xy = np.array([[_float(r["x"]), _float(r["y"])] for r in pts])
@@ -262,7 +289,7 @@ def build(results: Path) -> list[Path]:
     written = []
     summary = []
     for exp_dir in sorted(p for p in results.iterdir() if (p / "runs.csv").exists()):
-        rows = read_csv(exp_dir / "runs.csv")
+        rows = read_csv(exp_dir / "runs.csv", RUN_COLUMNS)
         if not rows:
             continue
         experiment = exp_dir.name
@@ -270,7 +297,8 @@ def build(results: Path) -> list[Path]:
         (exp_dir / "table.md").write_text(final_table(rows, experiment))
         written += [exp_dir / "curves.png", exp_dir / "table.md"]
         if (exp_dir / "latents.csv").exists():
-            plot_latents(read_csv(exp_dir / "latents.csv"), exp_dir / "latents.png")
+            latents = read_csv(exp_dir / "latents.csv", LATENT_COLUMNS)
+            plot_latents(latents, exp_dir / "latents.png")
             written.append(exp_dir / "latents.png")
         manifest = {}
         if (exp_dir / "manifest.json").exists():
@@ -318,7 +346,12 @@ def main(argv=None) -> int:
     results = Path(args.results)
     if not results.is_dir():
         parser.error(f"--results {results}: no such directory")
-    for path in build(results):
+    try:
+        written = build(results)
+    except ValueError as err:
+        print(f"python -m experiments.figures: error: {err}", file=sys.stderr)
+        return 2
+    for path in written:
         print(f"wrote {path}")
     return 0
 

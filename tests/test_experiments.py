@@ -152,3 +152,16 @@ def test_collect_concatenates_metrics_and_latents(tmp_path):
     assert rows[1]["experiment"] == "latents" and rows[1]["variant"] == "stochastic"
     lat = figures.read_csv(tmp_path / "out" / "latents.csv")
     assert len(lat) == 3 and lat[2]["z0"] == "8.0" and lat[2]["g1"] == "10.0"
+
+
+def test_figures_reject_broken_csvs_with_a_clear_error(tmp_path, capsys):
+    exp = tmp_path / "table3"
+    exp.mkdir()
+    (exp / "runs.csv").write_text("task,variant,method,seed\nantmaze,d,hlps,0\n")
+    assert figures.main(["--results", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "runs.csv: missing column(s) env_steps, success_eval_goal" in err
+    cols = ",".join(figures.RUN_COLUMNS)
+    (exp / "runs.csv").write_text(f"{cols}\nantmaze,d,hlps,zero,100,0.5\n")
+    assert figures.main(["--results", str(tmp_path)]) == 2
+    assert "line 2: seed 'zero' is not a number" in capsys.readouterr().err
