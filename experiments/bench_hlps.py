@@ -69,7 +69,9 @@ def measure_trainer(env, task, agent, n, batch, seeds, steps) -> dict:
         state, sums = interval(state, steps)
         jax.block_until_ready(sums)
         dt = time.perf_counter() - t0
-    key = "low_critic_loss" if agent == "hlps" else "critic_loss"
+    from hlps_jax.config import HIERARCHICAL
+
+    key = "low_critic_loss" if agent in HIERARCHICAL else "critic_loss"
     assert np.all(np.isfinite(sums[key])), "non-finite loss in the benchmark"
     assert np.all(sums["updates"] == steps * cfg.updates_per_step), "not all steps updated"
     return {
@@ -150,6 +152,12 @@ def main(argv=None) -> None:
         "--only-seed-rows", action="store_true", help="skip the per-N rows (parallel GPU runs)"
     )
     parser.add_argument("--no-flat", action="store_true")
+    parser.add_argument(
+        "--methods",
+        default="",
+        help="comma list of hierarchical methods (hess, lesson, hrac, ...) to time against "
+        "HLPS at the first N (same trainer, N, batch and ratios)",
+    )
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
@@ -189,6 +197,29 @@ def main(argv=None) -> None:
         rows.append(row)
         print(row, flush=True)
         _write(args, rows, partial=True)
+    methods = [m for m in args.methods.split(",") if m]
+    from hlps_jax.config import HIERARCHICAL
+
+    bad = [m for m in methods if m not in HIERARCHICAL or m == "hlps"]
+    if bad:
+        parser.error(f"--methods {','.join(bad)}: allowed {', '.join(m for m in HIERARCHICAL if m != 'hlps')}")
+    for method in methods:
+        n = ns[0]
+        ref = single.get(n) or measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
+        single[n] = ref
+        other = measure_trainer(env, args.task, method, n, args.batch, 1, args.steps)
+        rows.append(
+            {
+                "what": f"{method} vs hlps",
+                "n": n,
+                "hlps_sps": ref["sps"],
+                "method_sps": other["sps"],
+                "hlps_compile_s": other["compile_s"],
+                "of_hlps": other["sps"] / ref["sps"],
+            }
+        )
+        print(rows[-1], flush=True)
+        _write(args, rows, partial=True)
     if not args.no_seed_rows:
         n = args.seeds_envs
         one = single.get(n) or measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
@@ -217,6 +248,8 @@ def main(argv=None) -> None:
             ("hlps_sps", "HLPS", ",.0f"),
             ("flat_sps", "flat SAC", ",.0f"),
             ("of_flat", "x flat", ".2f"),
+            ("method_sps", "method", ",.0f"),
+            ("of_hlps", "x HLPS", ".2f"),
             ("ceiling_sps", "ceiling", ",.0f"),
             ("of_ceiling", "x ceiling", ".2f"),
             ("sac_update_ms", "update ms", ".2f"),
