@@ -2,7 +2,7 @@
 # GPU command for issue #8: one HLPS learning run (10 seeds vmapped) that fits one <= 9-minute
 # command, compile included, with the GPU preset: N envs per seed, fewer but larger updates at
 # the paper's gradient samples per env step (utd x batch = 1 x 128 low level, 1 x 100 encoder).
-# Highest matmul precision (physics). metrics.csv, config.json, latents and the log come back
+# Highest matmul precision (physics). metrics.csv, config.json, latents.tgz and the log come back
 # under $OUT; copy them to results/learning-gpu/<task>/ and run `make figures` here.
 # Usage on the device, from the repo root with .whl carried:
 #   TASK=antmaze NOISE=0.0 STEPS=600064 bash experiments/gpu/run_learning.sh
@@ -18,6 +18,8 @@ args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
 echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
 timeout "${TRAIN_TIMEOUT:-520}" python3 -m hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
 echo "train rc=$?"; grep -v -i warp "$OUT/train.log" | tail -15
-mkdir -p "$OUT/$run"
-cp -r /tmp/runs/$run/metrics.csv /tmp/runs/$run/config.json /tmp/runs/$run/latents "$OUT/$run/" 2>/dev/null
-ls -la "$OUT/$run"
+# At most 8 files come back: the metrics, config and log as they are, the latents as one tar.
+cp /tmp/runs/$run/metrics.csv "$OUT/metrics.csv" 2>/dev/null
+cp /tmp/runs/$run/config.json "$OUT/config.json" 2>/dev/null
+tar -C /tmp/runs/$run -czf "$OUT/latents.tgz" latents 2>/dev/null
+ls -la "$OUT"

@@ -4,16 +4,18 @@
 # The rows run as parallel processes: they compile at the same time on the host's cores and
 # take turns on the GPU for everything they execute (benchlib.device_lock, BENCH_LOCK), so no
 # timing overlaps another. Compile times are measured under that contention. Highest matmul
-# precision (physics). One JSON per process (tagged) and its log under $OUT.
+# precision (physics). One JSON per process (tagged) and its log, packed into $OUT/rows.tgz
+# (at most 8 files come back from a command).
 # Usage on the device, from the repo root with .whl carried:  bash experiments/gpu/run_rows.sh
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 export BENCH_LOCK=/tmp/bench.lock XLA_PYTHON_CLIENT_PREALLOCATE=false
-T=${ROWS_TIMEOUT:-560}
+T=${ROWS_TIMEOUT:-540}
+R=/tmp/rows; mkdir -p "$R"
 run() {  # tag, module, args...
   local tag=$1 mod=$2; shift 2
-  timeout "$T" python3 -m "experiments.$mod" "$@" --out "$OUT" --tag "$tag" \
-    > "$OUT/$tag.log" 2>&1; echo "$tag rc=$?" >> "$OUT/rc.txt"
+  timeout "$T" python3 -m "experiments.$mod" "$@" --out "$R" --tag "$tag" \
+    > "$R/$tag.log" 2>&1; echo "$tag rc=$?" >> "$R/rc.txt"
 }
 run hlps-n256 bench_hlps --envs 256 --no-seed-rows &
 run hlps-seeds-n256 bench_hlps --envs 256 --only-seed-rows --seeds 10 --seeds-envs 256 &
@@ -22,5 +24,6 @@ run train-n256 bench_train --envs 256 --steps 40 --no-seed-rows &
 run train-n2048 bench_train --envs 2048 --steps 40 --no-seed-rows &
 run train-seeds-n16 bench_train --envs 16 --steps 40 --only-seed-rows --seeds 10 --seeds-envs 16 --no-brax &
 wait
-cat "$OUT/rc.txt"
-for f in "$OUT"/*.log; do echo "== $f"; grep -v -i warp "$f" | grep -E "^\{|^\||x |rror" | tail -6; done
+tar -C /tmp -czf "$OUT/rows.tgz" rows
+cat "$R/rc.txt"
+for f in "$R"/*.log; do echo "== $f"; grep -v -i warp "$f" | grep -E "^ *[0-9a-z].*  |rror" | tail -4; done
