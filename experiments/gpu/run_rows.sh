@@ -18,6 +18,7 @@ run() {  # tag, module, args...
     > "$R/$tag.log" 2>&1; echo "$tag rc=$?" >> "$R/rc.txt"
 }
 run hlps-n256 bench_hlps --envs 256 --no-seed-rows &
+run hlps-n2048 bench_hlps --envs 2048 --no-seed-rows --no-flat &
 run hlps-seeds-n256 bench_hlps --envs 256 --only-seed-rows --seeds 10 --seeds-envs 256 &
 run hlps-seeds-n16 bench_hlps --envs 16 --only-seed-rows --seeds 10 --seeds-envs 16 &
 run train-n256 bench_train --envs 256 --steps 40 --no-seed-rows &
