@@ -202,7 +202,8 @@ def main(argv=None) -> None:
 
     bad = [m for m in methods if m not in HIERARCHICAL or m == "hlps"]
     if bad:
-        parser.error(f"--methods {','.join(bad)}: allowed {', '.join(m for m in HIERARCHICAL if m != 'hlps')}")
+        others = ", ".join(m for m in HIERARCHICAL if m != "hlps")
+        parser.error(f"--methods {','.join(bad)}: allowed {others}")
     for method in methods:
         n = ns[0]
         ref = single.get(n) or measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)

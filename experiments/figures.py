@@ -107,8 +107,20 @@ PAPER = paper_numbers()
 
 # --- data --------------------------------------------------------------------------------
 RUN_COLUMNS = ("task", "variant", "method", "seed", "env_steps", METRIC)
-LATENT_COLUMNS = ("task", "variant", "method", "seed", "env_steps", "t", "z0", "z1", "g0", "g1",
-                  "x", "y")
+LATENT_COLUMNS = (
+    "task",
+    "variant",
+    "method",
+    "seed",
+    "env_steps",
+    "t",
+    "z0",
+    "z1",
+    "g0",
+    "g1",
+    "x",
+    "y",
+)
 
 
 def read_csv(path: Path, required=()) -> list[dict]:
@@ -151,7 +163,9 @@ def curves_of(rows: list[dict], metric: str = METRIC) -> dict:
     table: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(dict)))
     for r in rows:
         key = (r["task"], r["variant"])
-        table[key][r["method"]][int(float(r["seed"]))][int(float(r["env_steps"]))] = _float(r[metric])
+        table[key][r["method"]][int(float(r["seed"]))][int(float(r["env_steps"]))] = _float(
+            r[metric]
+        )
     out: dict = {}
     for key, methods in table.items():
         out[key] = {}
@@ -254,14 +268,19 @@ def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
     run = (first["task"], first["variant"], first["method"])
     seed = min(int(float(r["seed"])) for r in rows)
     rows = [
-        r for r in rows if int(float(r["seed"])) == seed and (r["task"], r["variant"], r["method"]) == run
+        r
+        for r in rows
+        if int(float(r["seed"])) == seed and (r["task"], r["variant"], r["method"]) == run
     ]
     stages = sorted({int(float(r["env_steps"])) for r in rows})
     if len(stages) > max_stages:
         stages = [stages[round(i)] for i in np.linspace(0, len(stages) - 1, max_stages)]
     fig, axes = plt.subplots(1, len(stages), figsize=(4 * len(stages), 4), squeeze=False)
     for ax, stage in zip(axes[0], stages, strict=True):
-        pts = sorted((r for r in rows if int(float(r["env_steps"])) == stage), key=lambda r: int(float(r["t"])))
+        pts = sorted(
+            (r for r in rows if int(float(r["env_steps"])) == stage),
+            key=lambda r: int(float(r["t"])),
+        )
         z = np.array([[_float(r["z0"]), _float(r["z1"])] for r in pts])
         g = np.array([[_float(r["g0"]), _float(r["g1"])] for r in pts])
         xy = np.array([[_float(r["x"]), _float(r["y"])] for r in pts])

@@ -160,9 +160,7 @@ class TrainConfig:
                 f"env.xy_noise/env.random_start do not apply to {self.task} (its randomisation "
                 "is the task's own); allowed: leave them at their defaults"
             )
-        if self.env.object_density < 0 or (
-            self.env.object_density and self.task != "pusher7dof"
-        ):
+        if self.env.object_density < 0 or (self.env.object_density and self.task != "pusher7dof"):
             raise ValueError(
                 f"env.object_density {self.env.object_density} for {self.task}: only "
                 "pusher7dof has an object; allowed: 0 (the task's own) or > 0 for pusher7dof"

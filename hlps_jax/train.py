@@ -104,9 +104,7 @@ def make_agent(config: TrainConfig, env) -> FlatAgent | HLPSAgent:
 def reveals_xy(config: TrainConfig) -> bool:
     """True for x, y-subgoal methods (Oracle, HIRO, HRAC) on an image variant: the env is
     wrapped in ``envs.RevealXY`` and both SAC levels hide obs[:2] (``sac.hidden_inputs``)."""
-    return (
-        config.agent in HIERARCHICAL and config.hlps.subgoal_space == "xy" and config.env.image
-    )
+    return config.agent in HIERARCHICAL and config.hlps.subgoal_space == "xy" and config.env.image
 
 
 def make_env(config: TrainConfig):
@@ -165,7 +163,9 @@ class Programs:
             todo["_partial"] = self.interval.lower(state, jnp.int32(1))
         if len(todo) > 1:
             with ThreadPoolExecutor(len(todo)) as pool:
-                done = dict(zip(todo, pool.map(lambda low: low.compile(), todo.values())))
+                done = dict(
+                    zip(todo, pool.map(lambda low: low.compile(), todo.values()), strict=True)
+                )
         else:
             done = {name: low.compile() for name, low in todo.items()}
         for name, program in done.items():

@@ -352,17 +352,19 @@ def test_hidden_inputs_make_sac_blind_to_those_entries():
         sac.act(state, obs, k[2], deterministic=True),
         sac.act(state, moved, k[2], deterministic=True),
     )
+
     # The same update from either batch; without hidden inputs the batches differ.
     def batch(o):
         return sac.Transition(o, jnp.zeros((8, 2)), jnp.ones(8), o, jnp.ones(8))
 
     a, _ = sac.update(state, batch(obs), k[3])
     b, _ = sac.update(state, batch(moved), k[3])
-    for x, y in zip(jax.tree.leaves(a.actor_params), jax.tree.leaves(b.actor_params)):
+    for x, y in zip(jax.tree.leaves(a.actor_params), jax.tree.leaves(b.actor_params), strict=True):
         np.testing.assert_array_equal(x, y)
     plain = sac.create(jax.random.PRNGKey(0), SMALL, 5, -ones, ones)
     c = sac.act(plain, obs, k[2], deterministic=True)
     assert not np.allclose(c, sac.act(plain, moved, k[2], deterministic=True))
+
     # The actor penalty (HRAC's constraint) still gets the full observation: with x
     # negated (invisible to the networks) a dominant penalty ∝ x·a turns the actor's step.
     def penalty(o, action):
