@@ -27,9 +27,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import mujoco
-from brax.envs.base import Env, State
+from brax.envs.base import State
 from mujoco import mjx
 
+from envs.base import MjxGoalEnv
 from envs.maze_env import check_task_options
 
 SUCCESS_RADIUS = 0.25
@@ -264,7 +265,7 @@ def reacher_ee_fk(q: jax.Array) -> jax.Array:
     return end
 
 
-class Arm7DofEnv(Env):
+class Arm7DofEnv(MjxGoalEnv):
     """One 7-DOF arm task. Build it with :func:`envs.make` ("reacher7dof", "pusher7dof").
 
     Args:
@@ -330,24 +331,8 @@ class Arm7DofEnv(Env):
         return (17 if self.task == "reacher" else 20) + self.goal_dim
 
     @property
-    def action_size(self) -> int:
-        return self.mj_model.nu
-
-    @property
-    def backend(self) -> str:
-        return "mjx"
-
-    @property
     def dt(self) -> float:
         return float(self.mj_model.opt.timestep) * self.frame_skip
-
-    @property
-    def eval_goal(self) -> jax.Array:
-        return self._eval_goal
-
-    @property
-    def episode_length(self) -> int:
-        return self._episode_length
 
     @property
     def goal_dim(self) -> int:

@@ -13,10 +13,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from brax.envs.base import Env, State
+from brax.envs.base import State
 from mujoco import mjx
 
 from envs import ant
+from envs.base import MjxGoalEnv
 from envs.maze import Maze
 from envs.tasks import TaskSpec
 
@@ -48,7 +49,7 @@ def _tent(u: jax.Array) -> jax.Array:
     return jnp.maximum(0.0, 1.0 - jnp.abs(u))
 
 
-class AntMazeEnv(Env):
+class AntMazeEnv(MjxGoalEnv):
     """One Ant maze task. Build it with :func:`envs.make`.
 
     Args:
@@ -143,24 +144,8 @@ class AntMazeEnv(Env):
         return 29 + (VIEW * VIEW * 3 if self.image else 0) + self.task.goal_dim
 
     @property
-    def action_size(self) -> int:
-        return self.mj_model.nu
-
-    @property
-    def backend(self) -> str:
-        return "mjx"
-
-    @property
     def dt(self) -> float:
         return self.physics.control_dt
-
-    @property
-    def eval_goal(self) -> jax.Array:
-        return self._eval_goal
-
-    @property
-    def episode_length(self) -> int:
-        return self._episode_length
 
     @property
     def goal_dim(self) -> int:

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from brax.envs.base import State
 
+from envs.base import GoalEnv
 from envs.maze_env import check_task_options
 
 
-class PointMassEnv(Env):
+class PointMassEnv(GoalEnv):
     """What the point-mass tasks share: observation ``[pos (2), goal (2)]``, action ``[2]`` in
     ``[-1, 1]``, no physics engine (``pipeline_state`` is the position), ``reset_to``, and
     success within ``self.success_radius``. Subclasses set ``_episode_length``,
@@ -36,14 +37,6 @@ class PointMassEnv(Env):
     @property
     def dt(self) -> float:
         return 1.0
-
-    @property
-    def eval_goal(self) -> jax.Array:
-        return self._eval_goal
-
-    @property
-    def episode_length(self) -> int:
-        return self._episode_length
 
     @property
     def goal_dim(self) -> int:

@@ -93,12 +93,14 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     tasks = [t for t in args.tasks.split(",") if t]
     variants = [v for v in args.variants.split(",") if v]
-    bad = [t for t in tasks if t not in envs.names()] + [v for v in variants if v not in VARIANTS]
-    if bad or args.envs < 1 or args.repeats < 1:
-        parser.error(
-            f"unknown {', '.join(bad) or 'count'}; tasks: {', '.join(envs.names())}; "
-            f"variants: {', '.join(VARIANTS)}; --envs and --repeats >= 1"
-        )
+    bad_tasks = [t for t in tasks if t not in envs.names()]
+    bad_variants = [v for v in variants if v not in VARIANTS]
+    if bad_tasks:
+        parser.error(f"--tasks {','.join(bad_tasks)}: allowed {', '.join(envs.names())}")
+    if bad_variants:
+        parser.error(f"--variants {','.join(bad_variants)}: allowed {', '.join(VARIANTS)}")
+    if args.envs < 1 or args.repeats < 1:
+        parser.error("--envs and --repeats must be >= 1")
     rows = []
     ant = measure(envs.make("ant"), "full", args.envs, args.repeats)
     rows.append({"task": "ant", "variant": "full", **ant, "of_ant": 1.0})

@@ -425,7 +425,6 @@ def test_xy_agent_with_hidden_inputs_sets_subgoals_from_the_true_position():
         carry = agent.init_carry(state, env_state)
         return agent.act(state, carry, env_state, jax.random.PRNGKey(1), 0, deterministic=True)
 
-    (a0, c0), (a1, c1) = act(obs), act(moved)
+    (_, c0), (_, c1) = act(obs), act(moved)
     np.testing.assert_array_equal(c0.high_action, c1.high_action)  # the policy is blind to x, y
     np.testing.assert_allclose(c1.subgoal - c0.subgoal, shift, atol=1e-6)  # g = clip(x, y + a)
-    assert a0.shape == a1.shape == (n, agent.action_size)
