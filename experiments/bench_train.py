@@ -80,30 +80,26 @@ def measure_brax(env, n, batch, updates, steps, episode_length) -> dict:
     metrics = []
     t0 = time.perf_counter()
     with benchlib.device_lock():  # brax compiles inside its train(): held throughout
-        _brax_train(sac_train, sac_networks, env, n, batch, updates, steps, episode_length, metrics)
+        sac_train.train(
+            environment=env,
+            num_timesteps=3 * steps * n,  # num_evals=4 → 3 epochs of `steps` training steps
+            episode_length=episode_length,
+            num_envs=n,
+            num_eval_envs=1,
+            batch_size=batch,
+            grad_updates_per_step=updates,
+            min_replay_size=batch,
+            max_replay_size=max(64 * n, 2 * batch, 8192),
+            num_evals=4,
+            learning_rate=2e-4,
+            discounting=0.99,
+            network_factory=functools.partial(
+                sac_networks.make_sac_networks, hidden_layer_sizes=HIDDEN
+            ),
+            progress_fn=lambda step, m: metrics.append(m),
+        )
     sps = [m["training/sps"] for m in metrics if "training/sps" in m]
     return {"sps": sps[-1], "all_epochs_sps": sps, "total_s": time.perf_counter() - t0}
-
-
-def _brax_train(sac_train, sac_networks, env, n, batch, updates, steps, episode_length, metrics):
-    sac_train.train(
-        environment=env,
-        num_timesteps=3 * steps * n,  # num_evals=4 → 3 epochs of `steps` training steps
-        episode_length=episode_length,
-        num_envs=n,
-        num_eval_envs=1,
-        batch_size=batch,
-        grad_updates_per_step=updates,
-        min_replay_size=batch,
-        max_replay_size=max(64 * n, 2 * batch, 8192),
-        num_evals=4,
-        learning_rate=2e-4,
-        discounting=0.99,
-        network_factory=functools.partial(
-            sac_networks.make_sac_networks, hidden_layer_sizes=HIDDEN
-        ),
-        progress_fn=lambda step, m: metrics.append(m),
-    )
 
 
 def main(argv=None) -> None:
