@@ -152,8 +152,8 @@ class Programs:
         resume) goes to a ``fori_loop`` program with a traced bound, compiled on first use or
         here with ``partial=True``. Both run the same step function, so the split never
         changes the result. The programs are lowered one after the other and compiled in
-        parallel threads, for hosts with cores to spare (on the GPU, compile dominates a short
-        run's wall time; on the 2-core CPU it changes nothing, XLA already uses both cores).
+        parallel threads, meant for the GPU host's spare cores (compile dominates a short GPU
+        run's wall time; whether the threads shorten it there is not yet measured).
         """
         todo = {}
         if self._full is None:
