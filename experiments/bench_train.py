@@ -26,7 +26,7 @@ from experiments import benchlib
 HIDDEN = (256, 256, 256)
 
 
-def _config(task, n, batch, updates, seeds, steps):
+def _config(task, n, batch, updates, seeds, steps, actor_against="updated"):
     from hlps_jax.config import TrainConfig, with_overrides
 
     return with_overrides(
@@ -40,17 +40,17 @@ def _config(task, n, batch, updates, seeds, steps):
             "buffer_size": max(64 * n, 2 * batch, 8192),
             "steps": steps * n,
             "eval_every": steps * n,  # one interval = the timed chunk (the fixed-length program)
-            "sac": {"hidden": HIDDEN},
+            "sac": {"hidden": HIDDEN, "actor_against": actor_against},
             "env": {"xy_noise": 0.1},
         },
     )
 
 
-def measure_ours(env, task, n, batch, updates, seeds, steps) -> dict:
+def measure_ours(env, task, n, batch, updates, seeds, steps, actor_against="updated") -> dict:
     """Env steps/s (all seeds together) of the compiled interval program."""
     from hlps_jax.train import Programs
 
-    cfg = _config(task, n, batch, updates, seeds, steps)
+    cfg = _config(task, n, batch, updates, seeds, steps, actor_against)
     assert cfg.updates_per_step == updates
     programs = Programs(cfg, env)
     t0 = time.perf_counter()
@@ -118,6 +118,12 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--only-seed-rows", action="store_true", help="skip the per-N rows (parallel GPU runs)"
     )
+    parser.add_argument(
+        "--actor-against",
+        default="updated,current",
+        help="comma list of sac.actor_against values timed per N: 'updated' (the default, "
+        "the official code's order) and/or 'current' (brax's order: pre-update critics)",
+    )
     parser.add_argument("--episode-length", type=int, default=500)
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
@@ -128,32 +134,45 @@ def main(argv=None) -> None:
         parser.error(f"--envs must be comma-separated integers, got {args.envs!r}")
     if not ns or min(ns) < 1 or args.steps < 1 or args.seeds < 1 or args.updates < 1:
         parser.error("--envs, --steps, --seeds and --updates must be >= 1")
+    from hlps_jax.sac import ACTOR_AGAINST
+
+    orders = [x for x in args.actor_against.split(",") if x]
+    if not orders or any(o not in ACTOR_AGAINST for o in orders):
+        parser.error(f"--actor-against takes a comma list of {ACTOR_AGAINST}, got {orders}")
 
     env = envs.make(args.task, episode_length=args.episode_length)
     rows, single = [], {}
     for n in [] if args.only_seed_rows else ns:
-        ours = single[n] = measure_ours(env, args.task, n, args.batch, args.updates, 1, args.steps)
-        row = {
-            "what": "1 seed",
-            "n": n,
-            "ours_sps": ours["sps"],
-            "ours_compile_s": ours["compile_s"],
-        }
+        brax = None
         if not args.no_brax:
             try:
                 brax = measure_brax(
                     env, n, args.batch, args.updates, args.steps, args.episode_length
                 )
+            except Exception as err:  # report, keep measuring
+                brax = {"error": f"{type(err).__name__}: {err}"[:300]}
+        for order in orders:
+            ours = measure_ours(env, args.task, n, args.batch, args.updates, 1, args.steps, order)
+            if order == "updated":
+                single[n] = ours
+            row = {
+                "what": "1 seed",
+                "n": n,
+                "actor_against": order,
+                "ours_sps": ours["sps"],
+                "ours_compile_s": ours["compile_s"],
+            }
+            if brax and "error" in brax:
+                row["brax_error"] = brax["error"]
+            elif brax:
                 row.update(
                     brax_sps=brax["sps"],
                     ratio=ours["sps"] / brax["sps"],
                     brax_epochs_sps=brax["all_epochs_sps"],
                 )
-            except Exception as err:  # report, keep measuring
-                row["brax_error"] = f"{type(err).__name__}: {err}"[:300]
-        rows.append(row)
-        print(row, flush=True)
-        _write(args, rows, partial=True)
+            rows.append(row)
+            print(row, flush=True)
+            _write(args, rows, partial=True)
     if not args.no_seed_rows:
         n, b, u = args.seeds_envs, args.batch, args.updates
         one = single.get(n) or measure_ours(env, args.task, n, b, u, 1, args.steps)
@@ -162,6 +181,7 @@ def main(argv=None) -> None:
             {
                 "what": f"{args.seeds} seeds vs 1",
                 "n": n,
+                "actor_against": "updated",
                 "ours_sps": many["sps"],
                 "ours_compile_s": many["compile_s"],
                 "one_seed_sps": one["sps"],
@@ -179,6 +199,7 @@ def main(argv=None) -> None:
         [
             ("what", "run", "s"),
             ("n", "N", "d"),
+            ("actor_against", "actor vs critics", "s"),
             ("ours_sps", "hlps-jax", ",.0f"),
             ("brax_sps", "brax SAC", ",.0f"),
             ("ratio", "x brax", ".2f"),

@@ -5,8 +5,12 @@ functions over a :class:`SACState` pytree: ``create``, ``act``, ``update``.
 - Entropy temperature α learned towards ``target_entropy`` (default ``−|A|``) or fixed.
 - Tanh-squashed Gaussian actor scaled to the action bounds; ``reward_scale`` multiplies the
   reward inside the target (the paper's "reward scaling").
-- One ``update`` = critic step, then actor step (against the updated critics), then α step,
-  then the Polyak update of the target critics.
+- One ``update`` = critic step, then actor step, then α step, then the Polyak update of the
+  target critics. ``actor_against`` picks the critics in the actor loss: ``"updated"`` (this
+  step's critic update first; default: the official HLPS code, pranz24/SAC, SB3 and CleanRL do
+  this) or ``"current"`` (the pre-update critics, as brax's SAC does). ``"current"`` makes the
+  critic and actor steps independent, so XLA can run them concurrently: measured 7 % faster
+  per update on 2 CPU cores (BENCHMARKS.md, "Trainer").
 
 Paper appendix: learning rate 2e-4 for actor and critic at both levels, γ 0.99, 3×256 ReLU.
 """
@@ -22,6 +26,8 @@ from flax import struct
 
 from hlps_jax import networks
 from hlps_jax.types import Transition
+
+ACTOR_AGAINST = ("updated", "current")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +48,8 @@ class SACConfig:
     # Observation entries zeroed at every actor and critic input (the x, y that the image
     # variants hide from the policies but x, y subgoal methods carry; envs.RevealXY).
     hidden_inputs: tuple[int, ...] = ()
+    # Critics in the actor loss: "updated" (after this step's critic update) or "current".
+    actor_against: str = "updated"
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first invalid field and what is allowed."""
@@ -61,6 +69,10 @@ class SACConfig:
         if not self.init_alpha >= 0 or (self.learn_alpha and self.init_alpha == 0):
             raise ValueError(
                 f"sac.init_alpha must be >= 0 (> 0 when learn_alpha), got {self.init_alpha}"
+            )
+        if self.actor_against not in ACTOR_AGAINST:
+            raise ValueError(
+                f"sac.actor_against must be one of {ACTOR_AGAINST}, got {self.actor_against!r}"
             )
         if self.n_critics < 1:
             raise ValueError(f"sac.n_critics must be >= 1, got {self.n_critics}")
@@ -190,10 +202,12 @@ def update(
     updates, critic_opt = critic_tx.update(grads, state.critic_opt, state.critic_params)
     critic_params = optax.apply_updates(state.critic_params, updates)
 
+    actor_critics = critic_params if cfg.actor_against == "updated" else state.critic_params
+
     def actor_loss_fn(params):
         mean, log_std = actor.apply(params, obs)
         action, log_prob = networks.tanh_gaussian_sample(mean, log_std, k_pi, low, high)
-        q_pi = jnp.min(critic.apply(critic_params, obs, action), axis=0)
+        q_pi = jnp.min(critic.apply(actor_critics, obs, action), axis=0)
         loss = jnp.mean(alpha * log_prob - q_pi)
         if actor_penalty is not None:
             loss = loss + actor_penalty(batch.obs, action)

@@ -175,6 +175,7 @@ def test_changed_fields_lists_dotted_names_in_field_order():
         ("--env.reward shaped", "allowed: dense, sparse"),
         ("--sac.gamma 1.0", "[0, 1)"),
         ("--sac.hidden 0,64", "positive layer widths"),
+        ("--sac.actor-against old", "one of ('updated', 'current')"),
         ("--agent td3 --td3.policy-delay 0", ">= 1"),
         ("--run a/b", "allowed a plain directory name"),
         ("--num-envs many", "invalid int value"),

@@ -169,10 +169,12 @@ def sample_ref(actor_params, obs, noise, low, high):
 
 
 @functools.cache
-def one_update(target_entropy=1e3, learn_alpha=True):
+def one_update(target_entropy=1e3, learn_alpha=True, actor_against="updated"):
     """(before, batch, key, after, metrics) of one jitted update; the target critics are first
     moved away from the online ones so the test can tell them apart."""
-    config = dataclasses.replace(ONE, target_entropy=target_entropy, learn_alpha=learn_alpha)
+    config = dataclasses.replace(
+        ONE, target_entropy=target_entropy, learn_alpha=learn_alpha, actor_against=actor_against
+    )
     r = np.random.default_rng(123)
     state = sac.create(jax.random.PRNGKey(0), config, OBS, *BOUNDS)
     state = state.replace(
@@ -200,12 +202,14 @@ def test_one_update_metrics_keys_finite_and_step_counted():
     assert int(before.steps) == 0 and int(after.steps) == 1
 
 
-def test_one_update_losses_match_float64_recomputation():
+@pytest.mark.parametrize("actor_against", sac.ACTOR_AGAINST)
+def test_one_update_losses_match_float64_recomputation(actor_against):
     """Soft target ``2·r + 0.9·d·(min Q'(s', a') − α log π(a'|s'))`` from the target critics;
     critic loss ``½ Σ_critics mean (Q − y)²``; actor loss ``mean(α log π − min Q)`` against
-    the *updated* critics; entropy ``−mean log π``. The Gaussian draws are reproduced from the
-    update's key (``k_next, k_pi = split(key)``)."""
-    before, batch, key, after, metrics = one_update()
+    the updated critics (``actor_against="updated"``) or the pre-update ones (``"current"``);
+    entropy ``−mean log π``. The Gaussian draws are reproduced from the update's key
+    (``k_next, k_pi = split(key)``)."""
+    before, batch, key, after, metrics = one_update(actor_against=actor_against)
     low, high = BOUNDS
     k_next, k_pi = jax.random.split(key)
     obs, next_obs = np.asarray(batch.obs, np.float64), np.asarray(batch.next_obs, np.float64)
@@ -226,8 +230,12 @@ def test_one_update_losses_match_float64_recomputation():
 
     noise = np.asarray(jax.random.normal(k_pi, (16, ACT)), np.float64)
     action, log_prob = sample_ref(before.actor_params, obs, noise, low, high)
-    q_pi = critic_ref(after.critic_params, obs, action).min(axis=0)
+    critics = {"updated": after, "current": before}[actor_against].critic_params
+    q_pi = critic_ref(critics, obs, action).min(axis=0)
     np.testing.assert_allclose(metrics["actor_loss"], np.mean(alpha * log_prob - q_pi), rtol=1e-4)
+    other = {"updated": before, "current": after}[actor_against].critic_params
+    other_loss = np.mean(alpha * log_prob - critic_ref(other, obs, action).min(axis=0))
+    assert abs(other_loss - metrics["actor_loss"]) > 1e-3  # the two choices differ here
     np.testing.assert_allclose(metrics["entropy"], -log_prob.mean(), rtol=1e-4)
 
 
