@@ -21,8 +21,11 @@ run hlps-n256 bench_hlps --envs 256 --no-seed-rows &
 run hlps-n2048 bench_hlps --envs 2048 --no-seed-rows --no-flat &
 run hlps-seeds-n256 bench_hlps --envs 256 --only-seed-rows --seeds 10 --seeds-envs 256 &
 run hlps-seeds-n16 bench_hlps --envs 16 --only-seed-rows --seeds 10 --seeds-envs 16 &
-run train-n256 bench_train --envs 256 --steps 40 --no-seed-rows &
-run train-n2048 bench_train --envs 2048 --steps 40 --no-seed-rows &
+run train-n256 bench_train --envs 256 --steps 40 --no-seed-rows --actor-against updated &
+run train-n2048 bench_train --envs 2048 --steps 40 --no-seed-rows --actor-against updated &
+# brax's update order (sac.actor_against=current), against the brax rows of the two above
+run train-n256-cur bench_train --envs 256 --steps 40 --no-seed-rows --actor-against current --no-brax &
+run train-n2048-cur bench_train --envs 2048 --steps 40 --no-seed-rows --actor-against current --no-brax &
 run train-seeds-n16 bench_train --envs 16 --steps 40 --only-seed-rows --seeds 10 --seeds-envs 16 --no-brax &
 wait
 tar -C /tmp -czf "$OUT/rows.tgz" rows
