@@ -24,9 +24,10 @@ RESULTS_DIR = Path(__file__).resolve().parent.parent / "results" / "bench"
 @contextlib.contextmanager
 def device_lock():
     """Exclusive use of the device for a timed section, when several benchmark processes
-    share one accelerator (``BENCH_LOCK=<file>``, set by ``experiments/gpu/run_rows.sh``):
+    share one accelerator (set ``BENCH_LOCK=<file>`` for all of them):
     they compile in parallel (compile is host work and dominates GPU benchmark commands) and
-    execute one at a time, so no timing overlaps another process's. A no-op otherwise."""
+    execute one at a time, so no timing overlaps another process's. A no-op otherwise. (On the
+    H100, nine such processes finished no row in 9 minutes: docs/gpu-notes.md.)"""
     path = os.environ.get("BENCH_LOCK")
     if not path:
         yield

@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
 # GPU command for issue #8: one HLPS learning run (10 seeds vmapped) that fits one <= 9-minute
-# command, compile included, with the GPU preset: N envs per seed, fewer but larger updates at
-# the paper's gradient samples per env step (utd x batch = 1 x 128 low level, 1 x 100 encoder).
+# command, compile included, with the GPU preset: N envs per seed, UPD updates per training step
+# at the paper's gradient samples per env step (utd x batch = 1 x 128 low level, 1 x 100
+# encoder): UPD = N is the paper's schedule. UPD=16 (16x fewer, 16x larger updates) ran at 17k
+# env steps/s on the H100 and did not learn in 450k env steps: the ant never learned to walk
+# (docs/gpu-notes.md, 2026-12-14). Default UPD=64: 4x the updates, latency-bound, so cheap.
 # Highest matmul precision (physics). metrics.csv, config.json, latents.tgz and the log come back
 # under $OUT; copy them to results/learning-gpu/<task>/ and run `make figures` here.
 # Usage on the device, from the repo root with .whl carried:
 #   TASK=antmaze NOISE=0.0 STEPS=600064 bash experiments/gpu/run_learning.sh
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
-TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-16}
+TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64}
 run=${TASK}_hlps_gpu
 args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
       --steps "${STEPS:-600064}" --eval-every "${EVAL:-150000}"
