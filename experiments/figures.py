@@ -105,6 +105,12 @@ def paper_numbers() -> dict:
 PAPER = paper_numbers()
 
 
+def paper_experiment(name: str) -> str:
+    """The paper experiment a results directory reports on: ``table3-gpu`` (a run of Table 3's
+    setting made elsewhere, e.g. by one GPU command) compares with ``table3``."""
+    return name.split("-")[0]
+
+
 # --- data --------------------------------------------------------------------------------
 RUN_COLUMNS = ("task", "variant", "method", "seed", "env_steps", METRIC)
 LATENT_COLUMNS = (
@@ -210,7 +216,7 @@ def final_table(rows: list[dict], experiment: str) -> str:
             steps, values = by_method[m]
             mean, se, _ = mean_ci(values[:, -1:])
             cell = f"{mean[0]:.2f} ± {se[0]:.2f}"
-            paper = PAPER.get((experiment, task, variant, m))
+            paper = PAPER.get((paper_experiment(experiment), task, variant, m))
             if paper:
                 cell += f" ({paper[0]:.2f} ± {paper[1]:.2f})"
             cells.append(cell)
@@ -306,7 +312,7 @@ def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
 def build(results: Path) -> list[Path]:
     """Rebuild every figure and table under ``results``; returns the files written."""
     written = []
-    summary = []
+    summary, commands = [], []
     for exp_dir in sorted(p for p in results.iterdir() if (p / "runs.csv").exists()):
         rows = read_csv(exp_dir / "runs.csv", RUN_COLUMNS)
         if not rows:
@@ -333,8 +339,14 @@ def build(results: Path) -> list[Path]:
             f"| [{experiment}]({experiment}/table.md) | {runs} | {steps:,} | {seeds} | "
             f"{device} ({backend}) | {date} |"
         )
+        if manifest.get("command"):
+            commands.append(f"- `{experiment}`: `{manifest['command']}`")
     readme = results / "README.md"
-    readme.write_text(README_HEAD + "\n".join(summary) + "\n" + README_TAIL)
+    tail = README_TAIL
+    if commands:
+        tail += "\nRuns made by one command each (the exact command):\n\n" + "\n".join(commands)
+        tail += "\n"
+    readme.write_text(README_HEAD + "\n".join(summary) + "\n" + tail)
     written.append(readme)
     return written
 

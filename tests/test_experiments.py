@@ -111,6 +111,9 @@ def test_final_table_puts_the_paper_next_to_ours():
     assert (
         f"{np.mean(final):.2f} ± {np.std(final, ddof=1) / np.sqrt(3):.2f} (0.96 ± 0.00)" in antmaze
     )
+    # A results directory named after a paper experiment (``table3-gpu``) compares with it.
+    assert figures.final_table(rows, "table3-gpu") == table
+    assert "(0.96" not in figures.final_table(rows, "noise")
 
 
 def test_latent_figure_and_results_readme_from_csvs_alone(tmp_path):
@@ -126,13 +129,14 @@ def test_latent_figure_and_results_readme_from_csvs_alone(tmp_path):
                             "g0": t // 10, "g1": 0, "x": t * 0.1, "y": 0})  # fmt: skip
     paper.write_csv(exp / "latents.csv", latents)
     env = {"device_kind": "cpu", "platform": "cpu", "timestamp": "2026-12-13T22:00:00+00:00"}
-    (exp / "manifest.json").write_text(json.dumps({"environment": env}))
+    (exp / "manifest.json").write_text(json.dumps({"environment": env, "command": "make x"}))
     written = figures.build(results)
     assert exp / "latents.png" in written and (exp / "latents.png").stat().st_size > 10_000
     fig = figures.plot_latents(figures.read_csv(exp / "latents.csv"), tmp_path / "l.png")
     assert len([ax for ax in fig.axes if ax.get_title().endswith("env steps")]) == 4  # stages
     readme = (results / "README.md").read_text()
     assert "| [latents](latents/table.md) | 3 | 5,000 | 3 | cpu (cpu) | 2026-12-13 |" in readme
+    assert "- `latents`: `make x`" in readme  # a manifest's command is listed
 
 
 def test_collect_concatenates_metrics_and_latents(tmp_path):

@@ -6,7 +6,9 @@
 # env steps/s on the H100 and did not learn in 450k env steps: the ant never learned to walk
 # (docs/gpu-notes.md, 2026-12-14). Default UPD=64: 4x the updates, latency-bound, so cheap.
 # Highest matmul precision (physics). metrics.csv, config.json, latents.tgz and the log come back
-# under $OUT; copy them to results/learning-gpu/<task>/ and run `make figures` here.
+# under $OUT; copy them to results/table3-gpu/raw/<task>-deterministic-hlps/ (σ = 0 runs), collect
+# with experiments.paper.collect into results/table3-gpu/, write its manifest.json (device,
+# command) and run `make figures` here (results/table3-gpu/README.md says how it was done).
 # Usage on the device, from the repo root with .whl carried:
 #   TASK=antmaze NOISE=0.0 STEPS=600064 bash experiments/gpu/run_learning.sh
 source "$(dirname "$0")/common.sh"
