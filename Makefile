@@ -15,6 +15,11 @@ IMAGE  ?=
 EVAL   ?=
 EXP    ?= ablation
 ARGS   ?=
+# XLA's persistent compilation cache for the commands that train or evaluate (not for the
+# benchmarks, which time compilation, nor the tests): a rerun of the same program skips XLA's
+# compile (CPU, antmaze HLPS: 62 s -> 23 s). JAX_CACHE= (empty) turns it off.
+JAX_CACHE ?= $(CURDIR)/.cache/jax
+CACHE_ENV := $(if $(JAX_CACHE),JAX_COMPILATION_CACHE_DIR=$(JAX_CACHE))
 
 .PHONY: install test bench bench-gp bench-env bench-train bench-hlps check-walls check-learning \
 	train eval paper figures lint clean
@@ -46,11 +51,11 @@ bench-hlps: $(STAMP)
 
 # HLPS on the point-mass U-maze: prints its curve, exit 0 at >= 0.8 eval success.
 check-learning: $(STAMP)
-	$(PY) -m experiments.check_learning $(ARGS)
+	$(CACHE_ENV) $(PY) -m experiments.check_learning $(ARGS)
 
 # make eval RUN=antpush_hlps: success rates of the latest checkpoint and a rollout GIF
 eval: $(STAMP)
-	$(PY) -m hlps_jax.evaluate --run $(RUN) $(ARGS)
+	$(CACHE_ENV) $(PY) -m hlps_jax.evaluate --run $(RUN) $(ARGS)
 
 check-walls: $(STAMP)
 	$(PY) -m experiments.check_walls
@@ -58,7 +63,7 @@ check-walls: $(STAMP)
 # make train TASK=antpush AGENT=hlps STEPS=10000 SEEDS=1 RUN=name NOISE=0.1 REWARD=sparse
 #            IMAGE=true EVAL=5000 ARGS="--num-envs 64 ..."
 train: $(STAMP)
-	$(PY) -m hlps_jax.train --task $(TASK) --agent $(AGENT) --steps $(STEPS) --seeds $(SEEDS) \
+	$(CACHE_ENV) $(PY) -m hlps_jax.train --task $(TASK) --agent $(AGENT) --steps $(STEPS) --seeds $(SEEDS) \
 	  $(if $(RUN),--run $(RUN)) $(if $(NOISE),--env.xy-noise $(NOISE)) \
 	  $(if $(REWARD),--env.reward $(REWARD)) $(if $(IMAGE),--env.image $(IMAGE)) \
 	  $(if $(EVAL),--eval-every $(EVAL)) $(ARGS)
@@ -67,7 +72,7 @@ train: $(STAMP)
 # experiments/paper.py for table1 table3 noise window ablation transfer latents), then
 # make figures: every PNG and table from results/*/runs.csv, no training.
 paper: $(STAMP)
-	$(PY) -m experiments.paper $(EXP) $(ARGS)
+	$(CACHE_ENV) $(PY) -m experiments.paper $(EXP) $(ARGS)
 
 figures: $(STAMP)
 	$(PY) -m experiments.figures

@@ -91,6 +91,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
+    benchlib.no_compilation_cache()
     tasks = [t for t in args.tasks.split(",") if t]
     variants = [v for v in args.variants.split(",") if v]
     bad_tasks = [t for t in tasks if t not in envs.names()]

@@ -76,6 +76,7 @@ def main(argv=None) -> None:
         help="compile without the XLA options an env asks for on the CPU (the 7-DOF arms)",
     )
     args = parser.parse_args(argv)
+    benchlib.no_compilation_cache()
     gpu = jax.default_backend() != "cpu"
     ns = [int(x) for x in (args.envs or ("1,64,1024,4096" if gpu else "1,64,256")).split(",")]
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]

@@ -81,6 +81,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default=None, help="output folder (default results/bench)")
     parser.add_argument("--tag", default="", help="suffix of the JSON file name")
     args = parser.parse_args(argv)
+    benchlib.no_compilation_cache()
     for name in ("windows", "batches", "trajectories", "steps", "dense_chunk", "repeats"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be a positive integer")

@@ -161,6 +161,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
+    benchlib.no_compilation_cache()
     try:
         ns = [int(x) for x in args.envs.split(",") if x]
     except ValueError:

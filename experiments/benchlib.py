@@ -21,6 +21,12 @@ import jax
 RESULTS_DIR = Path(__file__).resolve().parent.parent / "results" / "bench"
 
 
+def no_compilation_cache() -> None:
+    """Benchmarks report compile times: never serve them from a persistent compilation cache
+    (the Makefile sets one for training through ``JAX_COMPILATION_CACHE_DIR``)."""
+    jax.config.update("jax_enable_compilation_cache", False)
+
+
 @contextlib.contextmanager
 def device_lock():
     """Exclusive use of the device for a timed section, when several benchmark processes
@@ -108,6 +114,9 @@ def environment() -> dict:
             "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
             "JAX_DEFAULT_MATMUL_PRECISION": str(jax.config.jax_default_matmul_precision),
             "JAX_ENABLE_X64": bool(jax.config.jax_enable_x64),
+            "compilation_cache": bool(
+                jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir
+            ),
         },
         "git_commit": _git_commit(),
         "timestamp": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),

@@ -456,7 +456,11 @@ def make_train(config: TrainConfig, env=None, agent=None):
         # A partial interval comes at a resume inside an interval or at an uneven end.
         partial = step % per_interval != 0 or total % per_interval != 0
         interval, evaluate = programs.compiled(state, partial=partial)
-        log(f"compiled in {time.perf_counter() - t_compile:.1f} s")
+        cache = jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
+        log(
+            f"compiled in {time.perf_counter() - t_compile:.1f} s"
+            + (f" (XLA compilation cache: {cache})" if cache else "")
+        )
         one_seed = jax.tree.map(lambda x: x[0], state.seeds)
         # Losses first, so a divergence is reported by the term where it shows first.
         metric_keys = sorted(

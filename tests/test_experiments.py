@@ -3,6 +3,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -169,3 +170,32 @@ def test_figures_reject_broken_csvs_with_a_clear_error(tmp_path, capsys):
     (exp / "runs.csv").write_text(f"{cols}\nantmaze,d,hlps,zero,100,0.5\n")
     assert figures.main(["--results", str(tmp_path)]) == 2
     assert "line 2: seed 'zero' is not a number" in capsys.readouterr().err
+
+
+def test_compilation_cache_for_training_only_never_for_benchmarks():
+    """make's training targets pass XLA's persistent cache (JAX_COMPILATION_CACHE_DIR); the
+    benchmarks, which report compile times, switch it off themselves."""
+    import subprocess
+
+    import jax
+
+    from experiments import benchlib
+
+    root = Path(__file__).resolve().parent.parent
+
+    def dry(*target):
+        out = subprocess.run(["make", "-n", *target], cwd=root, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        return out.stdout
+
+    assert "JAX_COMPILATION_CACHE_DIR=" in dry("train")
+    assert "JAX_COMPILATION_CACHE_DIR=" in dry("paper")
+    assert "JAX_COMPILATION_CACHE_DIR=" not in dry("train", "JAX_CACHE=")
+    assert "JAX_COMPILATION_CACHE_DIR=" not in dry("bench-train") + dry("test")
+    before = jax.config.jax_enable_compilation_cache
+    try:
+        benchlib.no_compilation_cache()
+        assert jax.config.jax_enable_compilation_cache is False
+        assert benchlib.environment()["flags"]["compilation_cache"] is False
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before)

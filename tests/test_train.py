@@ -211,7 +211,7 @@ def test_cli_refuses_to_resume_a_run_with_other_options(point_run, tmp_path):
 
 def test_make_train_end_to_end_runs_hlps_on_ant_push(tmp_path):
     """The README's `make train TASK=antpush` (HLPS, the Makefile's default agent) with a tiny
-    budget and the NOISE/REWARD overrides: MJX Ant Push, 2 seeds."""
+    budget and the NOISE/REWARD overrides: MJX Ant Push, 2 seeds, compilation cache on."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     args = (
         "--num-envs 2 --batch-size 32 --learning-starts 10 --eval-episodes 1 "
@@ -231,6 +231,7 @@ def test_make_train_end_to_end_runs_hlps_on_ant_push(tmp_path):
             "NOISE=0.0",
             "REWARD=sparse",
             f"ARGS={args}",
+            f"JAX_CACHE={tmp_path / 'xla-cache'}",
         ],
         cwd=ROOT,
         env=env,
@@ -241,6 +242,9 @@ def test_make_train_end_to_end_runs_hlps_on_ant_push(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "agent hlps" in out.stdout
     assert "steps 15 rounded up to 16 (8 training steps x 2 envs)" in out.stdout
+    # make train keeps XLA's persistent compilation cache (a rerun skips XLA's compile)
+    assert f"(XLA compilation cache: {tmp_path / 'xla-cache'})" in out.stdout
+    assert any(p.name.startswith("jit__interval") for p in (tmp_path / "xla-cache").iterdir())
     saved = json.load(open(tmp_path / "e2e" / "config.json"))
     assert saved["agent"] == "hlps" and saved["env"]["xy_noise"] == 0.0
     assert saved["env"]["reward"] == "sparse"

@@ -6,6 +6,9 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1  # a timed-out command keeps what it printed
 export OUT=${OUT:-$PWD/out}
+# XLA's persistent compilation cache: a command that finds the programs of an earlier one in
+# the carried .jaxcache skips XLA's compile (the benchmarks switch it off: they time compiles).
+export JAX_COMPILATION_CACHE_DIR=$PWD/.jaxcache
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c 'import jax; print("jax", jax.__version__, jax.devices())' | tee -a "$OUT/gpu.txt"

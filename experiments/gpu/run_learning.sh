@@ -21,10 +21,15 @@ args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
       --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
       --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir /tmp/runs --run "$run" --quiet)
 echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
+echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
 timeout "${TRAIN_TIMEOUT:-520}" python3 -m hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
 echo "train rc=$?"; grep -v -i warp "$OUT/train.log" | tail -15
 # At most 8 files come back: the metrics, config and log as they are, the latents as one tar.
 cp /tmp/runs/$run/metrics.csv "$OUT/metrics.csv" 2>/dev/null
 cp /tmp/runs/$run/config.json "$OUT/config.json" 2>/dev/null
 tar -C /tmp/runs/$run -czf "$OUT/latents.tgz" latents 2>/dev/null
+# The compiled programs, for the next command of the session: unpack into .jaxcache here and
+# carry [".whl", ".jaxcache"] (the working tree travels up to 64 MiB; .whl takes 38).
+tar -C .jaxcache -czf "$OUT/jaxcache.tgz" . 2>/dev/null
+[ "$(stat -c %s "$OUT/jaxcache.tgz" 2>/dev/null || echo 0)" -le 16000000 ] || rm -f "$OUT/jaxcache.tgz"
 ls -la "$OUT"
