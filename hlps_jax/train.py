@@ -456,7 +456,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
         # A partial interval comes at a resume inside an interval or at an uneven end.
         partial = step % per_interval != 0 or total % per_interval != 0
         interval, evaluate = programs.compiled(state, partial=partial)
-        cache = jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
+        cache = jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir
         log(
             f"compiled in {time.perf_counter() - t_compile:.1f} s"
             + (f" (XLA compilation cache: {cache})" if cache else "")
