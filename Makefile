@@ -21,7 +21,8 @@ ARGS   ?=
 JAX_CACHE ?= $(CURDIR)/.cache/jax
 CACHE_ENV := $(if $(JAX_CACHE),JAX_COMPILATION_CACHE_DIR=$(JAX_CACHE))
 
-.PHONY: install test bench bench-gp bench-env bench-train bench-hlps check-walls check-learning \
+.PHONY: install test bench bench-gp bench-env bench-train bench-hlps bench-compile check-walls \
+	check-learning \
 	train eval paper figures lint clean
 
 install: $(STAMP)
@@ -35,7 +36,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 tests
 
-bench: bench-gp bench-env bench-train bench-hlps
+bench: bench-gp bench-env bench-train bench-hlps bench-compile
 
 bench-gp: $(STAMP)
 	$(PY) -m experiments.bench_gp
@@ -48,6 +49,10 @@ bench-train: $(STAMP)
 
 bench-hlps: $(STAMP)
 	$(PY) -m experiments.bench_hlps
+
+# the trainer's compile time, cold vs warm XLA compilation cache, same run
+bench-compile: $(STAMP)
+	$(PY) -m experiments.bench_compile
 
 # HLPS on the point-mass U-maze: prints its curve, exit 0 at >= 0.8 eval success.
 check-learning: $(STAMP)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from envs.base import check_precision
 from envs.maze import BIT_BLOCK, BIT_FLOOR, BIT_PLATFORM, BIT_WALL, Maze, blocks_xml, world_xml
 
 TORQUE_LIMIT = 16.0
@@ -41,6 +42,8 @@ class Physics:
     wall_contacts: str = "torso_feet"  # which ant geoms collide with walls, platforms, blocks
     max_geom_pairs: int = -1  # MJX broad-phase cap per collision type (-1: off)
     max_contact_points: int = 24  # MJX cap on contacts kept per condim, deepest first (-1: off)
+    # Matmul precision of the physics, whatever the global default (envs.base.physics_frames)
+    matmul_precision: str = "highest"
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -49,6 +52,7 @@ class Physics:
             raise ValueError(f"wall_contacts {self.wall_contacts!r}: allowed {WALL_CONTACTS}")
         if not self.timestep > 0:
             raise ValueError(f"timestep must be > 0, got {self.timestep}")
+        check_precision(self.matmul_precision)
         for name in ("frame_skip", "solver_iterations", "ls_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -30,7 +30,7 @@ import mujoco
 from brax.envs.base import State
 from mujoco import mjx
 
-from envs.base import MjxGoalEnv
+from envs.base import MjxGoalEnv, check_precision, physics_frames
 from envs.maze_env import check_task_options
 
 SUCCESS_RADIUS = 0.25
@@ -275,6 +275,8 @@ class Arm7DofEnv(MjxGoalEnv):
       episode_length: the time limit in control steps (default 100, the paper's horizon).
       integrator, timestep, frame_skip, solver_iterations: physics settings; ``None`` keeps
         the faithful PETS value (reacher: RK4, 0.01, 2, 20; pusher: Euler, 0.01, 4, 20).
+      matmul_precision: the physics' matmul precision whatever the global default
+        (``"highest"``; ``envs.base.physics_frames``).
       object_density: the pusher's cylinder density (``None``: PETS' 1e-5, which barely moves
         under MuJoCo 3; e.g. 50 gives a 0.04 kg cylinder that the fork pushes).
     """
@@ -292,6 +294,7 @@ class Arm7DofEnv(MjxGoalEnv):
         frame_skip: int | None = None,
         solver_iterations: int | None = None,
         object_density: float | None = None,
+        matmul_precision: str = "highest",
     ):
         if task not in ARMS:
             raise ValueError(f"task {task!r}: allowed {tuple(ARMS)}")
@@ -304,6 +307,7 @@ class Arm7DofEnv(MjxGoalEnv):
             if value is not None and int(value) < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
         self.task = task
+        self.matmul_precision = check_precision(matmul_precision)
         self.reward_type = reward
         self._episode_length = int(episode_length or EPISODE_LENGTH)
         self.frame_skip = int(frame_skip or ARMS[task]["physics"][2])
@@ -382,7 +386,8 @@ class Arm7DofEnv(MjxGoalEnv):
         )
         if self.task == "reacher":
             data = data.replace(mocap_pos=goal[None])
-        data = mjx.kinematics(self.mjx_model, data)
+        with jax.default_matmul_precision(self.matmul_precision):
+            data = mjx.kinematics(self.mjx_model, data)
         distance = jnp.linalg.norm(self.achieved_goal(data) - goal)
         return State(
             pipeline_state=data,
@@ -397,8 +402,9 @@ class Arm7DofEnv(MjxGoalEnv):
         """One control step: ``frame_skip`` physics steps with ctrl = clip(a, −1, 1)·limit,
         then the kinematics of the new state (positions in obs are of the new qpos)."""
         data = state.pipeline_state.replace(ctrl=jnp.clip(action, -1.0, 1.0) * self._ctrl)
-        data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.mjx_model, d), data)
-        data = mjx.kinematics(self.mjx_model, data)
+        data = physics_frames(self.mjx_model, data, self.frame_skip, self.matmul_precision)
+        with jax.default_matmul_precision(self.matmul_precision):
+            data = mjx.kinematics(self.mjx_model, data)
         goal = state.info["goal"]
         distance = jnp.linalg.norm(self.achieved_goal(data) - goal)
         t = state.info["t"] + 1

@@ -17,7 +17,7 @@ from brax.envs.base import State
 from mujoco import mjx
 
 from envs import ant
-from envs.base import MjxGoalEnv
+from envs.base import MjxGoalEnv, physics_frames
 from envs.maze import Maze
 from envs.tasks import TaskSpec
 
@@ -197,8 +197,8 @@ class AntMazeEnv(MjxGoalEnv):
     def step(self, state: State, action: jax.Array) -> State:
         """One control step: ``frame_skip`` physics steps, then the xy noise."""
         data = state.pipeline_state.replace(ctrl=jnp.clip(action, -1.0, 1.0) * self._torque)
-        data = jax.lax.fori_loop(
-            0, self.physics.frame_skip, lambda _, d: mjx.step(self.mjx_model, d), data
+        data = physics_frames(
+            self.mjx_model, data, self.physics.frame_skip, self.physics.matmul_precision
         )
         rng, k_noise = jax.random.split(state.info["rng"])
         if self.xy_noise > 0:

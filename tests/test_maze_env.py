@@ -268,3 +268,32 @@ def test_maze_grid_api_errors():
     with pytest.raises(ValueError, match="episode_length must be >= 1"):
         envs.make("antmaze", episode_length=0)
     assert maze_lib.Maze.create(maze_lib.FALL, 4).elevated
+
+
+def _dot_precisions(env, global_precision: str) -> set[str]:
+    """The precisions of every ``dot_general`` in one lowered control step of ``env``, traced
+    under the program-wide default ``global_precision``."""
+    import re
+
+    state = env.reset(jax.random.PRNGKey(0))
+    with jax.default_matmul_precision(global_precision):
+        text = jax.jit(env.step).lower(state, jnp.zeros(env.action_size)).as_text()
+    dots = re.findall(r"stablehlo\.dot_general[^\n]*precision = \[(\w+), \w+\]", text)
+    assert len(dots) > 50  # the RK4 frames' contact and constraint algebra
+    return set(dots)
+
+
+def test_physics_matmuls_keep_their_precision_whatever_the_global_default():
+    """The Ant's physics runs at ``Physics.matmul_precision`` ("highest": exact float32 on
+    accelerators, where XLA's default is TF32) even in a program whose default is lower, so
+    the networks around it may run fast while the simulation stays faithful."""
+    env = stepper("antmaze")[0]
+    assert env.physics.matmul_precision == "highest"
+    assert _dot_precisions(env, "default") == {"HIGHEST"}
+    assert _dot_precisions(envs.make("antmaze", matmul_precision="default"), "highest") == {
+        "DEFAULT"
+    }
+    with pytest.raises(ValueError, match=r"matmul_precision 'tf32': allowed \('default'"):
+        envs.make("antmaze", matmul_precision="tf32")
+    with pytest.raises(ValueError, match=r"matmul_precision 'x': allowed"):
+        envs.make("reacher7dof", matmul_precision="x")

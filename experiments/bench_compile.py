@@ -1,0 +1,142 @@
+"""make bench-compile: the trainer's compile time with XLA's persistent compilation cache, cold
+(empty cache: the baseline) against warm (the same command again), in the same run.
+
+Each measurement is a fresh ``python -m hlps_jax.train`` process (a cache only pays off across
+processes), with ``JAX_COMPILATION_CACHE_DIR`` pointing at a cache that starts empty; the
+trainer logs ``compiled in … s`` (its interval and evaluation programs, compiled in parallel
+threads) and the process's wall time is timed around it. The cold and the warm run must
+write identical metrics: a cache that changed a result would be a bug.
+
+    python -m experiments.bench_compile                          # antmaze, HLPS, 16 envs
+    python -m experiments.bench_compile --task pointmaze --runs 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from experiments import benchlib
+
+COMPILED = re.compile(r"compiled in ([0-9.]+) s")
+
+
+def train_once(args, cache: Path, runs_dir: Path, name: str) -> dict:
+    """One trainer process; returns its compile time, wall time and final metrics row."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "hlps_jax.train",
+        "--task", args.task,
+        "--agent", args.agent,
+        "--num-envs", str(args.num_envs),
+        "--seeds", str(args.seeds),
+        "--steps", str(args.steps),
+        "--eval-every", str(args.steps),
+        "--runs-dir", str(runs_dir),
+        "--run", name,
+        "--quiet",
+    ]  # fmt: skip
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if out.returncode != 0:
+        raise RuntimeError(f"trainer failed ({out.returncode}): {out.stderr[-2000:]}")
+    match = COMPILED.search(out.stdout)
+    if not match:
+        raise RuntimeError(f"no 'compiled in' line in the trainer's log:\n{out.stdout[-2000:]}")
+    with open(runs_dir / name / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    return {"compile_s": float(match.group(1)), "wall_s": wall, "metrics": rows}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="antmaze")
+    parser.add_argument("--agent", default="hlps")
+    parser.add_argument("--num-envs", type=int, default=16)
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=1024, help="env steps per process")
+    parser.add_argument("--runs", type=int, default=2, help="processes: 1 cold, then warm ones")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--tag", default="")
+    args = parser.parse_args(argv)
+    benchlib.no_compilation_cache()
+    for name in ("num_envs", "seeds", "steps"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.runs < 2:
+        parser.error(f"--runs must be >= 2 (one cold, at least one warm), got {args.runs}")
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        cache, runs_dir = Path(tmp) / "cache", Path(tmp) / "runs"
+        for i in range(args.runs):
+            res = train_once(args, cache, runs_dir, f"r{i}")
+            files = list(cache.iterdir()) if cache.exists() else []
+            row = {
+                "what": "cold (empty cache)" if i == 0 else "warm (same command again)",
+                "compile_s": res["compile_s"],
+                "wall_s": res["wall_s"],
+                "cache_files": len(files),
+                "cache_mb": sum(f.stat().st_size for f in files) / 1e6,
+                "same_metrics": None,
+            }
+            if i == 0:
+                first = res["metrics"]
+            else:
+                keep = ("env_steps", "seed", "success_eval_goal", "return_eval_goal")
+                same = [{k: r.get(k) for k in keep} for r in res["metrics"]] == [
+                    {k: r.get(k) for k in keep} for r in first
+                ]
+                row.update(
+                    same_metrics=same,
+                    compile_ratio=res["compile_s"] / rows[0]["compile_s"],
+                    wall_ratio=res["wall_s"] / rows[0]["wall_s"],
+                )
+            rows.append(row)
+            print(row, flush=True)
+
+    device = benchlib.environment()["device_kind"]
+    print(
+        f"\ntrainer compile with XLA's persistent cache: {args.task}, {args.agent}, "
+        f"{args.num_envs} envs x {args.seeds} seeds, {args.steps} env steps per process ({device})"
+    )
+    benchlib.print_table(
+        rows,
+        [
+            ("what", "run", "s"),
+            ("compile_s", "compile s", ".1f"),
+            ("compile_ratio", "x cold", ".2f"),
+            ("wall_s", "process s", ".1f"),
+            ("wall_ratio", "x cold", ".2f"),
+            ("cache_files", "cache files", "d"),
+            ("cache_mb", "cache MB", ".1f"),
+            ("same_metrics", "same metrics", ""),
+        ],
+    )
+    record = {
+        "benchmark": "compile",
+        "task": args.task,
+        "agent": args.agent,
+        "num_envs": args.num_envs,
+        "seeds": args.seeds,
+        "steps": args.steps,
+        "rows": rows,
+        "environment": benchlib.environment(),
+    }
+    print("wrote", benchlib.write_json("compile", record, args.out, args.tag))
+    if not all(r["same_metrics"] for r in rows[1:]):
+        sys.exit("the warm run's metrics differ from the cold run's")
+
+
+if __name__ == "__main__":
+    main()
