@@ -107,7 +107,8 @@ PAPER = paper_numbers()
 
 def paper_experiment(name: str) -> str:
     """The paper experiment a results directory reports on: ``table3-gpu`` (a run of Table 3's
-    setting made elsewhere, e.g. by one GPU command) compares with ``table3``."""
+    setting made elsewhere, e.g. by one GPU command) compares with ``table3``; likewise a
+    variant ``deterministic-upd64`` (one setting of ours) compares with ``deterministic``."""
     return name.split("-")[0]
 
 
@@ -216,7 +217,7 @@ def final_table(rows: list[dict], experiment: str) -> str:
             steps, values = by_method[m]
             mean, se, _ = mean_ci(values[:, -1:])
             cell = f"{mean[0]:.2f} ± {se[0]:.2f}"
-            paper = PAPER.get((paper_experiment(experiment), task, variant, m))
+            paper = PAPER.get((paper_experiment(experiment), task, variant.split("-")[0], m))
             if paper:
                 cell += f" ({paper[0]:.2f} ± {paper[1]:.2f})"
             cells.append(cell)

@@ -114,6 +114,8 @@ def test_final_table_puts_the_paper_next_to_ours():
     )
     # A results directory named after a paper experiment (``table3-gpu``) compares with it.
     assert figures.final_table(rows, "table3-gpu") == table
+    suffixed = [{**r, "variant": r["variant"] + "-upd64"} for r in rows]
+    assert "(0.96 ± 0.00)" in figures.final_table(suffixed, "table3-gpu")
     assert "(0.96" not in figures.final_table(rows, "noise")
 
 
