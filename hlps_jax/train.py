@@ -12,7 +12,8 @@ only between intervals: evaluation (a second compiled program), logging and chec
 The train state is donated, so the replay buffers are updated in place. Seeds are a
 ``vmap`` over everything but the step counter, which stays unbatched so that warm-up
 switches remain real conditionals on the CPU (:func:`hlps_jax.control.branch`; on
-accelerators they become selects).
+accelerators they become selects); a one-seed run steps without the seed vmap, which would
+turn the auto-reset's conditional into a select.
 
 Bit-identical resume: the training stream depends only on the train state (agent, buffers,
 env states, per-seed keys, step), never on how the steps are split into calls, and
@@ -277,6 +278,14 @@ class Programs:
 
     def _interval_body(self, state: TrainState):
         step_all = jax.vmap(self._seed_step, in_axes=(None, 0))
+        if self.config.seeds == 1:
+            # One seed: no seed vmap. Under it the auto-reset's `cond` (is any episode over?)
+            # has a batched predicate and becomes a select that computes the resets every
+            # step: 7.6 % of an N = 2048 Ant step on the CPU (BENCHMARKS.md, "Trainer").
+            def step_all(step, seeds):
+                new, out = self._seed_step(step, jax.tree.map(lambda x: x[0], seeds))
+                return jax.tree.map(lambda x: x[None], (new, out))
+
         # Per-seed sums of the update metrics and episode counters (shapes known without
         # tracing the env step a second time).
         one_seed = jax.tree.map(lambda x: x[0], state.seeds)
