@@ -70,6 +70,13 @@ def main(argv=None) -> None:
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
     benchlib.no_compilation_cache()
+    import envs
+    from hlps_jax.config import AGENTS
+
+    if args.task not in envs.names():
+        parser.error(f"--task {args.task}: allowed {', '.join(envs.names())}")
+    if args.agent not in AGENTS:
+        parser.error(f"--agent {args.agent}: allowed {', '.join(AGENTS)}")
     for name in ("num_envs", "seeds", "steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")

@@ -25,10 +25,10 @@ import mujoco
 from mujoco import mjx
 
 import envs
+from envs.maze import BIT_FLOOR, BIT_WALL
 from experiments import benchlib
 
 VARIANTS = ("full", "no_block_border", "no_block_floor", "no_block_walls", "no_block")
-BIT_FLOOR, BIT_WALL = 1, 2
 BIT_BORDER = 16  # a fresh bit for the border planes in the variants that split them off
 
 

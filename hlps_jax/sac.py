@@ -9,8 +9,8 @@ functions over a :class:`SACState` pytree: ``create``, ``act``, ``update``.
   target critics. ``actor_against`` picks the critics in the actor loss: ``"updated"`` (this
   step's critic update first; default: the official HLPS code, pranz24/SAC, SB3 and CleanRL do
   this) or ``"current"`` (the pre-update critics, as brax's SAC does). ``"current"`` makes the
-  critic and actor steps independent, so XLA can run them concurrently: measured 7 % faster
-  per update on 2 CPU cores (BENCHMARKS.md, "Trainer").
+  critic and actor steps independent, so XLA can overlap them; in the trainer on 2 CPU cores
+  it gained 1–3 % (bench-train; BENCHMARKS.md, "Trainer").
 
 Paper appendix: learning rate 2e-4 for actor and critic at both levels, γ 0.99, 3×256 ReLU.
 """

@@ -277,14 +277,15 @@ class Programs:
         return new, out
 
     def _interval_body(self, state: TrainState):
-        step_all = jax.vmap(self._seed_step, in_axes=(None, 0))
         if self.config.seeds == 1:
             # One seed: no seed vmap. Under it the auto-reset's `cond` (is any episode over?)
             # has a batched predicate and becomes a select that computes the resets every
-            # step: 7.6 % of an N = 2048 Ant step on the CPU (BENCHMARKS.md, "Trainer").
+            # step: 7 % of an N = 2048 Ant training step on the CPU (BENCHMARKS.md, "Trainer").
             def step_all(step, seeds):
                 new, out = self._seed_step(step, jax.tree.map(lambda x: x[0], seeds))
                 return jax.tree.map(lambda x: x[None], (new, out))
+        else:
+            step_all = jax.vmap(self._seed_step, in_axes=(None, 0))
 
         # Per-seed sums of the update metrics and episode counters (shapes known without
         # tracing the env step a second time).

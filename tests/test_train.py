@@ -270,3 +270,17 @@ def test_flat_td3_learns_the_point_task_through_the_same_loop():
     assert final["success_eval_goal"] >= 0.9 and final["success_random_goal"] >= 0.8, final
     # updates start on the step that reaches learning_starts (500): steps 124..999, 4 each
     assert int(state.seeds.agent.steps[0]) == (1000 - 124) * 4
+
+
+def test_one_seed_run_keeps_the_auto_reset_a_real_conditional():
+    """Without the seed vmap (one seed), the auto-reset's `cond` stays a conditional in the
+    CPU program; under a seed vmap its predicate is batched and XLA computes every reset each
+    step (a select). Counted in the lowered interval programs of the point task."""
+
+    def conditionals(seeds):
+        programs = train.Programs(point_config(seeds=seeds))
+        state = programs.init(jax.random.PRNGKey(0))
+        return programs.interval.lower(state, jnp.int32(1)).as_text().count("stablehlo.case")
+
+    one, two = conditionals(1), conditionals(2)
+    assert one == two + 1, (one, two)
