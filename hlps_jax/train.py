@@ -12,8 +12,9 @@ only between intervals: evaluation (a second compiled program), logging and chec
 The train state is donated, so the replay buffers are updated in place. Seeds are a
 ``vmap`` over everything but the step counter, which stays unbatched so that warm-up
 switches remain real conditionals on the CPU (:func:`hlps_jax.control.branch`; on
-accelerators they become selects); a one-seed run steps without the seed vmap, which would
-turn the auto-reset's conditional into a select.
+accelerators they become selects), and but the env step, which runs once over all
+seeds × envs as one flat batch: under the seed vmap the auto-reset's conditional would
+become a select.
 
 Bit-identical resume: the training stream depends only on the train state (agent, buffers,
 env states, per-seed keys, step), never on how the steps are split into calls, and
@@ -229,12 +230,17 @@ class Programs:
         )
         return info
 
-    def _seed_step(self, step: jax.Array, s: SeedState):
-        cfg, agent, n = self.config, self.agent, self.config.num_envs
+    def _seed_act(self, step: jax.Array, s: SeedState):
+        """One seed's actions ``[N, A]`` for its ``N`` envs, its new carry and keys."""
         rng, k_act, k_update = jax.random.split(s.rng, 3)
+        env_steps = step * self.config.num_envs
+        action, carry = self.agent.act(s.agent, s.carry, s.env_state, k_act, env_steps)
+        return action, carry, rng, k_update
+
+    def _seed_learn(self, step, s: SeedState, action, carry, rng, k_update, next_state):
+        """One seed's buffer write, updates and counters after its env step."""
+        cfg, agent, n = self.config, self.agent, self.config.num_envs
         env_steps = step * n
-        action, carry = agent.act(s.agent, s.carry, s.env_state, k_act, env_steps)
-        next_state = self.wrapped.step(s.env_state, action)
         carry, item, info = agent.observe(s.agent, carry, s.env_state, action, next_state)
         buffer = agent.store(s.buffer, item)
 
@@ -276,17 +282,24 @@ class Programs:
         )
         return new, out
 
-    def _interval_body(self, state: TrainState):
-        if self.config.seeds == 1:
-            # One seed: no seed vmap. Under it the auto-reset's `cond` (is any episode over?)
-            # has a batched predicate and becomes a select that computes the resets every
-            # step: 7 % of an N = 2048 Ant training step on the CPU (BENCHMARKS.md, "Trainer").
-            def step_all(step, seeds):
-                new, out = self._seed_step(step, jax.tree.map(lambda x: x[0], seeds))
-                return jax.tree.map(lambda x: x[None], (new, out))
-        else:
-            step_all = jax.vmap(self._seed_step, in_axes=(None, 0))
+    def _step_all(self, step: jax.Array, seeds: SeedState):
+        """One training step of every seed: ``seeds`` has a leading axis ``[S]``.
 
+        Acting and learning are vmapped over seeds; the env step is not: it runs once over
+        all ``S × N`` envs as one flat batch. Under a seed vmap the auto-reset's ``cond`` ("is
+        any episode over?") would get a batched predicate and XLA would compute every reset
+        and select over the whole ``mjx.Data`` at each step (+7.6 % of an N = 2048 Ant step on
+        the CPU, BENCHMARKS.md "Trainer"); flat, it stays a real conditional.
+        """
+        per_seed = functools.partial(jax.vmap, in_axes=(None, 0, 0, 0, 0, 0, 0))
+        action, carry, rng, k_update = jax.vmap(self._seed_act, in_axes=(None, 0))(step, seeds)
+        s, n = self.config.seeds, self.config.num_envs
+        flat = lambda x: x.reshape((s * n, *x.shape[2:]))  # noqa: E731
+        next_state = self.wrapped.step(jax.tree.map(flat, seeds.env_state), flat(action))
+        next_state = jax.tree.map(lambda x: x.reshape((s, n, *x.shape[1:])), next_state)
+        return per_seed(self._seed_learn)(step, seeds, action, carry, rng, k_update, next_state)
+
+    def _interval_body(self, state: TrainState):
         # Per-seed sums of the update metrics and episode counters (shapes known without
         # tracing the env step a second time).
         one_seed = jax.tree.map(lambda x: x[0], state.seeds)
@@ -299,7 +312,7 @@ class Programs:
 
         def body(carry):
             state, acc = carry
-            seeds, out = step_all(state.step, state.seeds)
+            seeds, out = self._step_all(state.step, state.seeds)
             acc = jax.tree.map(lambda a, o: a + o.astype(jnp.float32), acc, out)
             return state.replace(step=state.step + 1, seeds=seeds), acc
 

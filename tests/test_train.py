@@ -272,10 +272,12 @@ def test_flat_td3_learns_the_point_task_through_the_same_loop():
     assert int(state.seeds.agent.steps[0]) == (1000 - 124) * 4
 
 
-def test_one_seed_run_keeps_the_auto_reset_a_real_conditional():
-    """Without the seed vmap (one seed), the auto-reset's `cond` stays a conditional in the
-    CPU program; under a seed vmap its predicate is batched and XLA computes every reset each
-    step (a select). Counted in the lowered interval programs of the point task."""
+def test_seed_vmap_keeps_the_auto_reset_a_real_conditional():
+    """The env steps over all seeds × envs as one flat batch outside the seed vmap, so the
+    auto-reset's `cond` stays a conditional in the CPU program of a 2-seed run as in a 1-seed
+    run; under the seed vmap its predicate would be batched and XLA would compute every reset
+    each step (a select: one `stablehlo.case` fewer). Counted in the lowered interval programs
+    of the point task."""
 
     def conditionals(seeds):
         programs = train.Programs(point_config(seeds=seeds))
@@ -283,4 +285,4 @@ def test_one_seed_run_keeps_the_auto_reset_a_real_conditional():
         return programs.interval.lower(state, jnp.int32(1)).as_text().count("stablehlo.case")
 
     one, two = conditionals(1), conditionals(2)
-    assert one == two + 1, (one, two)
+    assert one == two == 3, (one, two)
