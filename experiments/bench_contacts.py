@@ -56,29 +56,29 @@ def variant_model(mj_model: mujoco.MjModel, variant: str) -> mujoco.MjModel:
     return m
 
 
-def measure(env, variant: str, n: int, repeats: int, warm_steps: int = 20) -> dict:
-    """Milliseconds per ``mjx.step`` of ``n`` envs (a scan of 10, median of ``repeats``), from
-    states after ``warm_steps`` frames of the full model (so contacts are realistic)."""
+def warm_states(env, n: int, warm_steps: int = 20):
+    """``mjx.Data [n]`` after ``warm_steps`` frames of the full model from ``n`` resets (so
+    contacts are realistic); computed once per task and shared by its variants."""
     full = mjx.put_model(env.mj_model)
-    model = mjx.put_model(variant_model(env.mj_model, variant))
     data = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n)).pipeline_state
-    warm = jax.jit(jax.vmap(lambda d: mjx.step(full, d)))
-    for _ in range(warm_steps):
-        data = warm(data)
 
-    def chain(fn, reps):
-        def run(d):
-            def body(d, _):
-                return fn(d), None
+    def frames(d):
+        return jax.lax.fori_loop(0, warm_steps, lambda _, d: mjx.step(full, d), d)
 
-            return jax.lax.scan(body, d, None, length=reps)[0]
+    return jax.jit(jax.vmap(frames))(data)
 
-        return run
 
+def measure(env, variant: str, data, repeats: int) -> dict:
+    """Milliseconds per ``mjx.step`` of the envs in ``data`` (a scan of 10, median of
+    ``repeats``) for ``env``'s model with ``variant`` applied."""
+    model = mjx.put_model(variant_model(env.mj_model, variant))
     step = jax.vmap(lambda d: mjx.step(model, d))
-
     reps = 10
-    t_step = benchlib.time_compiled(chain(step, reps), data, repeats=repeats)
+
+    def chain(d):
+        return jax.lax.scan(lambda d, _: (step(d), None), d, None, length=reps)[0]
+
+    t_step = benchlib.time_compiled(chain, data, repeats=repeats)
     return {"step_ms": 1e3 * t_step["median_s"] / reps, "compile_s": t_step["compile_s"]}
 
 
@@ -103,16 +103,29 @@ def main(argv=None) -> None:
     if args.envs < 1 or args.repeats < 1:
         parser.error("--envs and --repeats must be >= 1")
     rows = []
-    ant = measure(envs.make("ant"), "full", args.envs, args.repeats)
+
+    def record():
+        return {
+            "benchmark": "contacts",
+            "envs": args.envs,
+            "rows": rows,
+            "environment": benchlib.environment(),
+        }
+
+    ant_env = envs.make("ant")
+    ant = measure(ant_env, "full", warm_states(ant_env, args.envs), args.repeats)
     rows.append({"task": "ant", "variant": "full", **ant, "of_ant": 1.0})
+    print(rows[-1], flush=True)
     for task in tasks:
         env = envs.make(task)
+        data = warm_states(env, args.envs)
         for variant in variants:
-            r = measure(env, variant, args.envs, args.repeats)
+            r = measure(env, variant, data, args.repeats)
             rows.append(
                 {"task": task, "variant": variant, **r, "of_ant": ant["step_ms"] / r["step_ms"]}
             )
             print(rows[-1], flush=True)
+            benchlib.write_json("contacts", record(), args.out, args.tag)  # partial rows survive
     print(
         f"\none mjx.step (one RK4 frame) of {args.envs} envs, ms "
         f"({jax.devices()[0].device_kind}); 'x ant' = plain-ant step time / this step time"
@@ -127,13 +140,7 @@ def main(argv=None) -> None:
             ("compile_s", "compile s", ".1f"),
         ],
     )
-    record = {
-        "benchmark": "contacts",
-        "envs": args.envs,
-        "rows": rows,
-        "environment": benchlib.environment(),
-    }
-    print("wrote", benchlib.write_json("contacts", record, args.out, args.tag))
+    print("wrote", benchlib.write_json("contacts", record(), args.out, args.tag))
 
 
 if __name__ == "__main__":

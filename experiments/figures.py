@@ -340,8 +340,12 @@ def build(results: Path) -> list[Path]:
             f"| [{experiment}]({experiment}/table.md) | {runs} | {steps:,} | {seeds} | "
             f"{device} ({backend}) | {date} |"
         )
+        # "command": one command for the whole experiment, or a per-run "command" in "runs"
         if manifest.get("command"):
             commands.append(f"- `{experiment}`: `{manifest['command']}`")
+        for name, run in sorted(manifest.get("runs", {}).items()):
+            if isinstance(run, dict) and run.get("command"):
+                commands.append(f"- `{experiment}/{name}`: `{run['command']}`")
     readme = results / "README.md"
     tail = README_TAIL
     if commands:

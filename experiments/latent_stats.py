@@ -1,0 +1,123 @@
+"""Diagnose an HLPS run from its saved evaluation latents: does the ant walk, does the latent
+space keep the geometry, how far are the subgoals.
+
+Reads ``runs/<run>/latents/step*_seed*.npz`` (or a ``latents.tgz`` that a GPU command brought
+back) and prints one row per evaluation and seed; ``--out`` writes the rows as JSON. No JAX.
+
+Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` random):
+
+- ``walk_fixed`` / ``walk_random``: the largest distance of the torso x, y from its start
+  in any episode (a low level that cannot walk stays below ≈ 1);
+- ``closest_goal``: the closest approach to ``--goal`` in the fixed-goal episodes;
+- ``z_span``: the extent of the online latents z along each axis;
+- ``r2_x`` / ``r2_y``: R² of a linear fit of each latent axis on (x, y), 1 = the latent is
+  an affine map of the position (no collapse);
+- ``subgoal_gap``: the median ‖z − g‖ between the latent and the subgoal in force.
+
+Usage::
+
+    python -m experiments.latent_stats results/.../latents.tgz --goal 0,8 --out stats.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import re
+import sys
+import tarfile
+from pathlib import Path
+
+import numpy as np
+
+NAME = re.compile(r"step(\d+)_seed(\d+)\.npz$")
+
+
+def load(source: Path) -> list[tuple[int, int, dict[str, np.ndarray]]]:
+    """``(env_steps, seed, arrays)`` for every saved evaluation in a directory or a tgz."""
+    out = []
+    if source.is_dir():
+        for path in sorted(source.rglob("step*_seed*.npz")):
+            m = NAME.search(path.name)
+            with np.load(path) as data:
+                out.append((int(m[1]), int(m[2]), {k: data[k] for k in data.files}))
+    else:
+        with tarfile.open(source) as tar:
+            for member in tar.getmembers():
+                m = NAME.search(member.name)
+                if m and member.isfile():
+                    raw = io.BytesIO(tar.extractfile(member).read())
+                    with np.load(raw) as data:
+                        out.append((int(m[1]), int(m[2]), {k: data[k] for k in data.files}))
+    return sorted(out, key=lambda r: (r[0], r[1]))
+
+
+def stats(arrays: dict[str, np.ndarray], goal: np.ndarray | None) -> dict[str, float]:
+    """Diagnostics of one evaluation: ``z``, ``subgoal``, ``xy`` are ``[T, 2E, 2]``."""
+    z, g, xy = arrays["z"], arrays["subgoal"], arrays["xy"]
+    e = xy.shape[1] // 2
+    walk = np.linalg.norm(xy - xy[:1], axis=-1)  # [T, 2E]
+    flat_z = z.reshape(-1, z.shape[-1])
+    design = np.c_[xy.reshape(-1, 2), np.ones(len(flat_z))]
+    coef, *_ = np.linalg.lstsq(design, flat_z, rcond=None)
+    resid = ((flat_z - design @ coef) ** 2).sum(0)
+    total = ((flat_z - flat_z.mean(0)) ** 2).sum(0)
+    # a constant latent axis (collapse) explains nothing: R² 0
+    r2 = np.where(total > 1e-12, 1.0 - resid / np.maximum(total, 1e-12), 0.0)
+    row = {
+        "walk_fixed": float(walk[:, :e].max()),
+        "walk_random": float(walk[:, e:].max()),
+        "z_span_0": float(np.ptp(flat_z[:, 0])),
+        "z_span_1": float(np.ptp(flat_z[:, 1])),
+        "r2_x": float(r2[0]),
+        "r2_y": float(r2[1]),
+        "subgoal_gap": float(np.median(np.linalg.norm(z - g, axis=-1))),
+    }
+    if goal is not None:
+        row["closest_goal"] = float(np.linalg.norm(xy[:, :e] - goal, axis=-1).min())
+    return row
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("source", type=Path, help="a latents directory or a latents.tgz")
+    parser.add_argument("--goal", default=None, help="the fixed eval goal x,y, e.g. 0,8")
+    parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
+    args = parser.parse_args(argv)
+    if not args.source.exists():
+        print(f"error: {args.source} does not exist (a latents directory or .tgz)", file=sys.stderr)
+        return 2
+    goal = None
+    if args.goal is not None:
+        try:
+            goal = np.array([float(v) for v in args.goal.split(",")])
+            assert goal.shape == (2,)
+        except (ValueError, AssertionError):
+            print(f"error: --goal {args.goal!r} must be two numbers x,y", file=sys.stderr)
+            return 2
+    rows = [
+        {"env_steps": steps, "seed": seed, **stats(arrays, goal)}
+        for steps, seed, arrays in load(args.source)
+    ]
+    if not rows:
+        print(f"error: no step*_seed*.npz in {args.source}", file=sys.stderr)
+        return 2
+    keys = list(rows[0])
+    print("  ".join(f"{k:>12}" for k in keys))
+    for row in rows:
+        print(
+            "  ".join(
+                f"{row[k]:>12}" if isinstance(row[k], int) else f"{row[k]:>12.2f}" for k in keys
+            )
+        )
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(
+            json.dumps({"source": str(args.source), "goal": args.goal, "rows": rows}, indent=1)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

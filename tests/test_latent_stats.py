@@ -1,0 +1,67 @@
+"""experiments.latent_stats on synthetic latents: known walks, an affine and a collapsed
+latent, directory and tgz sources, bad input."""
+
+import json
+import tarfile
+
+import numpy as np
+import pytest
+
+from experiments import latent_stats
+
+T, E = 6, 2  # steps, episodes per kind (fixed goal, random)
+
+
+def synthetic(collapsed=False):
+    t = np.arange(T, dtype=np.float64)[:, None]
+    xy = np.zeros((T, 2 * E, 2))
+    xy[:, 0, 0] = 0.5 * t[:, 0]  # fixed-goal episode 0 walks 2.5 along x
+    xy[:, 2, 1] = 2.0 * t[:, 0]  # random episode 0 walks 10 along y
+    xy[:, 1] = [1.0, 1.0]  # the others stand still (episode 1 away from the origin)
+    z = xy @ np.array([[2.0, 0.0], [1.0, -3.0]]) + np.array([0.5, 1.0])
+    if collapsed:
+        z = np.ones_like(z)
+    g = z + np.array([3.0, 4.0])  # every subgoal 5 away
+    return {"z": z, "subgoal": g, "xy": xy}
+
+
+def test_stats_of_a_known_walk_and_an_affine_latent():
+    row = latent_stats.stats(synthetic(), goal=np.array([3.0, 0.0]))
+    assert row["walk_fixed"] == pytest.approx(2.5)
+    assert row["walk_random"] == pytest.approx(10.0)
+    assert row["r2_x"] == pytest.approx(1.0) and row["r2_y"] == pytest.approx(1.0)
+    assert row["subgoal_gap"] == pytest.approx(5.0)
+    assert row["closest_goal"] == pytest.approx(0.5)  # episode 0 ends at (2.5, 0)
+    # z0 = 2x + y + 0.5 runs from 0.5 to 10.5, z1 = 1 - 3y from -29 to 1
+    assert row["z_span_0"] == pytest.approx(10.0)
+    assert row["z_span_1"] == pytest.approx(30.0)
+
+
+def test_a_collapsed_latent_has_no_fit():
+    row = latent_stats.stats(synthetic(collapsed=True), goal=None)
+    assert row["z_span_0"] == 0.0 and row["r2_x"] == 0.0
+    assert "closest_goal" not in row
+
+
+def test_reads_a_directory_and_a_tgz_alike(tmp_path, capsys):
+    d = tmp_path / "latents"
+    d.mkdir()
+    for step, seed in [(100, 0), (100, 1), (200, 0)]:
+        np.savez(d / f"step{step:09d}_seed{seed}.npz", **synthetic())
+    with tarfile.open(tmp_path / "latents.tgz", "w:gz") as tar:
+        tar.add(d, arcname="latents")
+    for source in (d, tmp_path / "latents.tgz"):
+        out = tmp_path / f"{source.name}.json"
+        assert latent_stats.main([str(source), "--goal", "3,0", "--out", str(out)]) == 0
+        rows = json.loads(out.read_text())["rows"]
+        assert [(r["env_steps"], r["seed"]) for r in rows] == [(100, 0), (100, 1), (200, 0)]
+        assert rows[2]["walk_random"] == pytest.approx(10.0)
+    assert "walk_fixed" in capsys.readouterr().out
+
+
+def test_bad_input_is_an_error(tmp_path, capsys):
+    assert latent_stats.main([str(tmp_path / "missing")]) == 2
+    assert latent_stats.main([str(tmp_path), "--goal", "1"]) == 2
+    assert "two numbers" in capsys.readouterr().err
+    assert latent_stats.main([str(tmp_path)]) == 2  # no npz
+    assert "no step" in capsys.readouterr().err
