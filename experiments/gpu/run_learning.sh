@@ -3,8 +3,9 @@
 # command, compile included, with the GPU preset: N envs per seed, UPD updates per training step
 # at the paper's gradient samples per env step (utd x batch = 1 x 128 low level, 1 x 100
 # encoder): UPD = N is the paper's schedule. UPD=16 (16x fewer, 16x larger updates) ran at 17k
-# env steps/s on the H100 and did not learn in 450k env steps: the ant never learned to walk
-# (docs/gpu-notes.md, 2026-12-14). Default UPD=64: 4x the updates, latency-bound, so cheap.
+# env steps/s on the H100 and had not learned to walk by 450k env steps; UPD=256 (the paper's
+# schedule at N=256) ran at 8.4k and walked by 150k (docs/gpu-notes.md #4, #8). Default UPD=64
+# (4x fewer than the paper's) is between them and not yet measured.
 # Highest matmul precision (physics). metrics.csv, config.json, latents.tgz and the log come back
 # under $OUT; copy them to results/table3-gpu/raw/<task>-deterministic-hlps/ (σ = 0 runs), collect
 # with experiments.paper.collect into results/table3-gpu/, write its manifest.json (device,
