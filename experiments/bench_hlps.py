@@ -15,6 +15,7 @@ The N env steps alone are timed too, and the ceiling with them paid in sequence.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
@@ -49,17 +50,31 @@ def _config(task, agent, n, batch, seeds, steps):
     )
 
 
-def measure_trainer(env, task, agent, n, batch, seeds, steps) -> dict:
-    """Env steps/s (all seeds together) of the compiled interval program, after one warm-up
-    interval that fills the buffer past the warm-up."""
+def prepare_trainer(env, task, agent, n, batch, seeds, steps) -> dict:
+    """The trainer's interval program for this row, initialised and compiled (no evaluation
+    program: the benchmark never evaluates)."""
     from hlps_jax.train import Programs
 
     cfg = _config(task, agent, n, batch, seeds, steps)
     programs = Programs(cfg, env)
     t0 = time.perf_counter()
     state = programs.init(jax.random.PRNGKey(0))
-    interval, _ = programs.compiled(state)
-    compile_s = time.perf_counter() - t0
+    interval, _ = programs.compiled(state, evaluation=False)
+    return {
+        "cfg": cfg,
+        "agent": agent,
+        "state": state,
+        "interval": interval,
+        "compile_s": time.perf_counter() - t0,
+    }
+
+
+def time_trainer(p: dict, steps: int) -> dict:
+    """Env steps/s (all seeds together) of a prepared interval program, after one warm-up
+    interval that fills the buffer past the warm-up."""
+    from hlps_jax.config import HIERARCHICAL
+
+    cfg, interval, state = p["cfg"], p["interval"], p.pop("state")  # donated below
     with benchlib.device_lock():
         warm = max(steps, cfg.hlps.triplet_window + 2)
         for _ in range(-(-warm // steps)):
@@ -69,21 +84,24 @@ def measure_trainer(env, task, agent, n, batch, seeds, steps) -> dict:
         state, sums = interval(state, steps)
         jax.block_until_ready(sums)
         dt = time.perf_counter() - t0
-    from hlps_jax.config import HIERARCHICAL
-
-    key = "low_critic_loss" if agent in HIERARCHICAL else "critic_loss"
+    key = "low_critic_loss" if p["agent"] in HIERARCHICAL else "critic_loss"
     assert np.all(np.isfinite(sums[key])), "non-finite loss in the benchmark"
     assert np.all(sums["updates"] == steps * cfg.updates_per_step), "not all steps updated"
     return {
-        "sps": steps * n * seeds / dt,
-        "compile_s": compile_s,
+        "sps": steps * cfg.num_envs * cfg.seeds / dt,
+        "compile_s": p["compile_s"],
         "timed_s": dt,
         "updates_per_step": cfg.updates_per_step,
     }
 
 
-def measure_update_ceiling(obs_size, action_size, batch, updates) -> dict:
-    """Back-to-back SAC updates (3×256, batch ``batch``) on a fixed batch: updates/s."""
+def measure_trainer(env, task, agent, n, batch, seeds, steps) -> dict:
+    """:func:`prepare_trainer` then :func:`time_trainer`."""
+    return time_trainer(prepare_trainer(env, task, agent, n, batch, seeds, steps), steps)
+
+
+def prepare_ceiling(obs_size, action_size, batch, updates) -> dict:
+    """Back-to-back SAC updates (3×256, batch ``batch``) on a fixed batch, compiled."""
     import jax.numpy as jnp
 
     from hlps_jax import sac
@@ -101,7 +119,6 @@ def measure_update_ceiling(obs_size, action_size, batch, updates) -> dict:
         discount=jnp.ones(batch),
     )
 
-    @jax.jit
     def loop(state, key):
         def body(s, k):
             s, m = sac.update(s, data, k)
@@ -109,13 +126,20 @@ def measure_update_ceiling(obs_size, action_size, batch, updates) -> dict:
 
         return jax.lax.scan(body, state, jax.random.split(key, updates))
 
-    timing = benchlib.time_compiled(loop, state, jax.random.PRNGKey(2), repeats=3)
-    return {"updates_per_s": updates / timing["median_s"], "median_s": timing["median_s"]}
+    args = (state, jax.random.PRNGKey(2))
+    compiled, compile_s = benchlib.compile_fn(loop, *args)
+    return {"compiled": compiled, "args": args, "compile_s": compile_s, "updates": updates}
 
 
-def measure_env(env, n, steps) -> dict:
-    """Env steps/s of the N vectorised env steps alone (uniform random actions, the real
-    auto-reset): what every training step pays before any update."""
+def time_ceiling(p: dict) -> dict:
+    """Updates/s of a prepared :func:`prepare_ceiling` loop."""
+    timing = benchlib.time_call(p["compiled"], *p["args"], repeats=3)
+    return {"updates_per_s": p["updates"] / timing["median_s"], "median_s": timing["median_s"]}
+
+
+def prepare_env(env, n, steps) -> dict:
+    """The N vectorised env steps alone (uniform random actions, the real auto-reset), what
+    every training step pays before any update, compiled."""
     import jax.numpy as jnp
 
     import envs
@@ -133,8 +157,15 @@ def measure_env(env, n, steps) -> dict:
 
         return jax.lax.scan(body, state, jax.random.split(k_act, steps))[1]
 
-    timing = benchlib.time_compiled(run, jax.random.PRNGKey(0), repeats=3)
-    return {"sps": steps * n / timing["median_s"]}
+    args = (jax.random.PRNGKey(0),)
+    compiled, compile_s = benchlib.compile_fn(run, *args)
+    return {"compiled": compiled, "args": args, "compile_s": compile_s, "env_steps": steps * n}
+
+
+def time_env(p: dict) -> dict:
+    """Env steps/s of a prepared :func:`prepare_env` program."""
+    timing = benchlib.time_call(p["compiled"], *p["args"], repeats=3)
+    return {"sps": p["env_steps"] / timing["median_s"]}
 
 
 def main(argv=None) -> None:
@@ -153,6 +184,12 @@ def main(argv=None) -> None:
     )
     parser.add_argument("--no-flat", action="store_true")
     parser.add_argument(
+        "--compile-threads",
+        default="auto",
+        help="compile a row's programs in this many threads before timing them one by one "
+        "('auto': one per program on accelerators, 1 on the CPU)",
+    )
+    parser.add_argument(
         "--methods",
         default="",
         help="comma list of hierarchical methods (hess, lesson, hrac, ...) to time against "
@@ -168,16 +205,35 @@ def main(argv=None) -> None:
         parser.error(f"--envs must be comma-separated integers, got {args.envs!r}")
     if not ns or min(ns) < 1 or args.steps < 1 or args.seeds < 1:
         parser.error("--envs, --steps and --seeds must be >= 1")
+    try:
+        benchlib.compile_threads(args.compile_threads, 1)
+    except ValueError as e:
+        parser.error(str(e))
 
     env = envs.make(args.task)
     rows, single = [], {}
     for n in [] if args.only_seed_rows else ns:
-        hlps = single[n] = measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
-        u = hlps["updates_per_step"]
+        u = _config(args.task, "hlps", n, args.batch, 1, args.steps).updates_per_step
         low_obs = env.observation_size - env.goal_dim + 2
-        ceiling = measure_update_ceiling(low_obs, env.action_size, args.batch, u * args.steps)
+        trainer = functools.partial(prepare_trainer, env, args.task, n=n, batch=args.batch)
+        jobs = {
+            "hlps": functools.partial(trainer, "hlps", seeds=1, steps=args.steps),
+            "ceiling": functools.partial(
+                prepare_ceiling, low_obs, env.action_size, args.batch, u * args.steps
+            ),
+            "env": functools.partial(prepare_env, env, n, args.steps),
+        }
+        if not args.no_flat:
+            jobs["flat"] = functools.partial(trainer, "sac", seeds=1, steps=args.steps)
+        t0 = time.perf_counter()
+        ready = benchlib.compile_all(
+            jobs, benchlib.compile_threads(args.compile_threads, len(jobs))
+        )
+        row_compile_s = time.perf_counter() - t0
+        hlps = single[n] = time_trainer(ready["hlps"], args.steps)
+        ceiling = time_ceiling(ready["ceiling"])
         ceiling_sps = ceiling["updates_per_s"] * n / u
-        env_sps = measure_env(env, n, args.steps)["sps"]
+        env_sps = time_env(ready["env"])["sps"]
         # The same ceiling when the env steps are paid too (sequentially, as in one step).
         with_env = 1.0 / (1.0 / ceiling_sps + 1.0 / env_sps)
         row = {
@@ -185,6 +241,7 @@ def main(argv=None) -> None:
             "n": n,
             "hlps_sps": hlps["sps"],
             "hlps_compile_s": hlps["compile_s"],
+            "row_compile_s": row_compile_s,
             "ceiling_sps": ceiling_sps,
             "of_ceiling": hlps["sps"] / ceiling_sps,
             "sac_update_ms": 1e3 / ceiling["updates_per_s"],
@@ -193,7 +250,7 @@ def main(argv=None) -> None:
             "of_ceiling_with_env": hlps["sps"] / with_env,
         }
         if not args.no_flat:
-            flat = measure_trainer(env, args.task, "sac", n, args.batch, 1, args.steps)
+            flat = time_trainer(ready["flat"], args.steps)
             row.update(flat_sps=flat["sps"], of_flat=hlps["sps"] / flat["sps"])
         rows.append(row)
         print(row, flush=True)
@@ -224,8 +281,17 @@ def main(argv=None) -> None:
         _write(args, rows, partial=True)
     if not args.no_seed_rows:
         n = args.seeds_envs
-        one = single.get(n) or measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
-        many = measure_trainer(env, args.task, "hlps", n, args.batch, args.seeds, args.steps)
+        trainer = functools.partial(
+            prepare_trainer, env, args.task, "hlps", n, args.batch, steps=args.steps
+        )
+        jobs = {"many": functools.partial(trainer, seeds=args.seeds)}
+        if n not in single:
+            jobs["one"] = functools.partial(trainer, seeds=1)
+        ready = benchlib.compile_all(
+            jobs, benchlib.compile_threads(args.compile_threads, len(jobs))
+        )
+        one = single.get(n) or time_trainer(ready["one"], args.steps)
+        many = time_trainer(ready["many"], args.steps)
         rows.append(
             {
                 "what": f"{args.seeds} seeds vs 1",
@@ -260,6 +326,7 @@ def main(argv=None) -> None:
             ("one_seed_sps", "1 seed", ",.0f"),
             ("seed_ratio", "x 1 seed", ".2f"),
             ("hlps_compile_s", "compile s", ".1f"),
+            ("row_compile_s", "row compile s", ".1f"),
         ],
     )
     print("wrote", _write(args, rows, partial=False))

@@ -11,10 +11,13 @@ import os
 import platform
 import statistics
 import subprocess
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import jax
 
@@ -27,6 +30,9 @@ def no_compilation_cache() -> None:
     jax.config.update("jax_enable_compilation_cache", False)
 
 
+_THREAD_LOCK = threading.Lock()
+
+
 @contextlib.contextmanager
 def device_lock():
     """Exclusive use of the device for a timed section, when several benchmark processes
@@ -34,27 +40,54 @@ def device_lock():
     they compile in parallel (compile is host work and dominates GPU benchmark commands) and
     execute one at a time, so no timing overlaps another process's. A no-op otherwise. (On the
     H100, nine such processes finished no row in 9 minutes: docs/gpu-notes.md.)"""
-    path = os.environ.get("BENCH_LOCK")
-    if not path:
-        yield
-        return
-    with open(path, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
+    with _THREAD_LOCK:  # one timed section at a time within this process too
+        path = os.environ.get("BENCH_LOCK")
+        if not path:
             yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+            return
+        with open(path, "a") as handle:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def time_compiled(fn: Callable, *args, repeats: int = 5) -> dict:
-    """Compile ``jax.jit(fn)`` for ``args`` and time it.
-
-    Returns ``{"compile_s", "median_s", "min_s", "repeats"}``; the first (warm-up) call after
-    compilation is not timed, every timed call ends with ``block_until_ready``.
-    """
+def compile_fn(fn: Callable, *args) -> tuple[Callable, float]:
+    """``jax.jit(fn)`` compiled ahead of time for ``args``, and the seconds it took."""
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - start
+    return compiled, time.perf_counter() - start
+
+
+def compile_all(jobs: dict[str, Callable[[], Any]], threads: int = 1) -> dict[str, Any]:
+    """Run the compile ``jobs`` (each a no-argument callable) in ``threads`` threads; returns
+    their results by name. A benchmark that times several programs compiles them all first,
+    then times them one by one, so no timing overlaps a compile. XLA's compile releases the
+    GIL: on the 16-core GPU host the programs of one row compile side by side; on a 2-core
+    CPU one compile already fills the machine, so ``threads=1`` there."""
+    if threads <= 1 or len(jobs) <= 1:
+        return {name: job() for name, job in jobs.items()}
+    with ThreadPoolExecutor(min(threads, len(jobs))) as pool:
+        futures = {name: pool.submit(job) for name, job in jobs.items()}
+        return {name: f.result() for name, f in futures.items()}
+
+
+def compile_threads(value: str, jobs: int) -> int:
+    """``--compile-threads``: ``auto`` = one per job on accelerators, 1 on the CPU."""
+    if value == "auto":
+        return 1 if jax.default_backend() == "cpu" else jobs
+    try:
+        threads = int(value)
+    except ValueError:
+        threads = 0
+    if threads < 1:
+        raise ValueError(f"--compile-threads {value!r}: allowed 'auto' or an integer >= 1")
+    return threads
+
+
+def time_call(compiled: Callable, *args, repeats: int = 5, compile_s: float = 0.0) -> dict:
+    """Time an already compiled program on ``args`` (see :func:`time_compiled`)."""
     with device_lock():
         jax.block_until_ready(compiled(*args))
         times = []
@@ -71,6 +104,16 @@ def time_compiled(fn: Callable, *args, repeats: int = 5) -> dict:
         "repeats": repeats,
         "output": output,
     }
+
+
+def time_compiled(fn: Callable, *args, repeats: int = 5) -> dict:
+    """Compile ``jax.jit(fn)`` for ``args`` and time it.
+
+    Returns ``{"compile_s", "median_s", "min_s", "repeats", "output"}``; the first (warm-up)
+    call after compilation is not timed, every timed call ends with ``block_until_ready``.
+    """
+    compiled, compile_s = compile_fn(fn, *args)
+    return time_call(compiled, *args, repeats=repeats, compile_s=compile_s)
 
 
 def _git_commit() -> str:

@@ -144,7 +144,7 @@ class Programs:
         self.evaluate = jax.jit(self._evaluate, compiler_options=opts)
         self._full = self._partial = self._evaluate_compiled = None
 
-    def compiled(self, state: TrainState, partial: bool = False):
+    def compiled(self, state: TrainState, partial: bool = False, evaluation: bool = True):
         """Ahead-of-time compiled ``(run_interval, evaluate)`` for states like ``state``,
         compiled once per :class:`Programs` and reused by every later call.
 
@@ -153,13 +153,15 @@ class Programs:
         back from the device; any other ``n`` (the last interval of a run, the first after a
         resume) goes to a ``fori_loop`` program with a traced bound, compiled on first use or
         here with ``partial=True``. Both run the same step function, so the split never
-        changes the result. The programs are lowered one after the other and compiled in
+        changes the result. ``evaluation=False`` skips the evaluation program (benchmarks;
+        the second element is then ``None`` until a later call compiles it). The programs are lowered one after the other and compiled in
         parallel threads, meant for the GPU host's spare cores (compile dominates a short GPU
         run's wall time; whether the threads shorten it there is not yet measured).
         """
         todo = {}
         if self._full is None:
             todo["_full"] = self.interval_full.lower(state)
+        if evaluation and self._evaluate_compiled is None:
             todo["_evaluate_compiled"] = self.evaluate.lower(state.seeds.agent, self.eval_key(0))
         if partial and self._partial is None:
             todo["_partial"] = self.interval.lower(state, jnp.int32(1))
