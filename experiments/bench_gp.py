@@ -7,6 +7,10 @@ Cases (issue sizes by default):
   dense ``jnp.linalg.solve`` of the same system. Timed as a ``lax.scan`` over
   ``--batches`` distinct batches inside one program (as in a training step), reported per
   batch.
+- the same with its gradient (value and gradient of Σ mean² with respect to the encoder
+  outputs and the three hyper-parameters, as the encoder and GP steps need it): the dense
+  baseline, the Cholesky posterior through ``cho_factor`` (a LAPACK/cuSOLVER call) and the
+  default unrolled 3 × 3 factorisation (:func:`hlps_jax.gp.cholesky_unrolled`).
 - Kalman filter over ``--trajectories`` × ``--steps``: :func:`hlps_jax.kalman.filter`
   (``lax.scan``) and :func:`hlps_jax.kalman.filter_parallel` (``lax.associative_scan``) vs the
   dense GP, one ``jnp.linalg.solve`` of the T × T system per trajectory, which yields the same
@@ -19,6 +23,7 @@ absolute difference of its output from the baseline's.
 from __future__ import annotations
 
 import argparse
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +52,28 @@ def scan_over_batches(posterior):
         def body(carry, batch):
             mean, var = posterior(*batch, AMP, ELL, NOISE)
             return carry + jnp.sum(mean) + jnp.sum(var), (mean[:1], var[:1])
+
+        return jax.lax.scan(body, 0.0, (xs, fs))
+
+    return run
+
+
+def scan_over_gradients(posterior):
+    """Value and gradient of Σ mean² w.r.t. ``f`` and the log hyper-parameters, per batch."""
+
+    def loss(f, log_hyper, x):
+        mean, var = posterior(x, f, *jnp.exp(log_hyper))
+        return jnp.sum(jnp.square(mean)) + jnp.sum(var)
+
+    grad = jax.value_and_grad(loss, argnums=(0, 1))
+
+    def run(xs, fs):
+        log_hyper = jnp.log(jnp.array([AMP, ELL, NOISE]))
+
+        def body(carry, batch):
+            x, f = batch
+            value, (g_f, g_h) = grad(f, log_hyper, x)
+            return carry + value, (g_f[:1], g_h)
 
         return jax.lax.scan(body, 0.0, (xs, fs))
 
@@ -98,7 +125,10 @@ def main(argv=None) -> None:
     ours = benchlib.time_compiled(
         scan_over_batches(gp.batch_posterior), xs, fs, repeats=args.repeats
     )
-    for impl, res, ref in (("dense solve (baseline)", base, None), ("cholesky (ours)", ours, base)):
+    for impl, res, ref in (
+        ("dense solve (baseline)", base, None),
+        ("cholesky, unrolled (ours)", ours, base),
+    ):
         diff = None
         if ref is not None:
             diff = max(
@@ -113,6 +143,44 @@ def main(argv=None) -> None:
         rows.append(
             {
                 "case": "batch_posterior",
+                "impl": impl,
+                "shape": shape_b,
+                "compile_s": res["compile_s"],
+                "median_s": res["median_s"],
+                "min_s": res["min_s"],
+                "per_call_us": per_batch * 1e6,
+                "windows_per_s": args.windows / per_batch,
+                "speedup": base["median_s"] / res["median_s"],
+                "max_abs_diff": diff,
+            }
+        )
+
+    lapack = functools.partial(gp.batch_posterior, unroll=False)
+    unrolled = functools.partial(gp.batch_posterior, unroll=True)
+    timed = {
+        impl: benchlib.time_compiled(scan_over_gradients(fn), xs, fs, repeats=args.repeats)
+        for impl, fn in (
+            ("dense solve (baseline)", dense_posterior),
+            ("cholesky, cho_factor call", lapack),
+            ("cholesky, unrolled (ours)", unrolled),
+        )
+    }
+    base = timed["dense solve (baseline)"]
+    for impl, res in timed.items():
+        diff = None
+        if res is not base:
+            diff = max(
+                float(jnp.max(jnp.abs(a - b)))
+                for a, b in zip(
+                    jax.tree.leaves(res["output"][1]),
+                    jax.tree.leaves(base["output"][1]),
+                    strict=True,
+                )
+            )
+        per_batch = res["median_s"] / args.batches
+        rows.append(
+            {
+                "case": "batch_posterior_grad",
                 "impl": impl,
                 "shape": shape_b,
                 "compile_s": res["compile_s"],

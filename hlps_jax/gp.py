@@ -109,14 +109,62 @@ def matern32(x1: jax.Array, x2: jax.Array, amplitude, lengthscale) -> jax.Array:
     return matern32_from_distance(pairwise_distance(x1, x2), amp, ell)
 
 
+UNROLL_MAX = 8  # windows up to this many states use the unrolled factorisation
+
+
+def cholesky_unrolled(a: jax.Array) -> list[list[jax.Array | None]]:
+    """Lower Cholesky factor of small SPD matrices ``a [..., n, n]`` as nested lists of
+    ``[...]`` arrays (``L[i][j]`` for ``j <= i``; ``None`` above the diagonal).
+
+    The textbook column-by-column algorithm written out for a static ``n``: elementwise
+    operations over the batch that XLA fuses, instead of a LAPACK/cuSOLVER call per batch of
+    tiny matrices (HLPS's windows are 3 × 3; such a call breaks fusion, and its gradient adds
+    triangular solves). Same operations as an unblocked ``potrf``, so the same round-off.
+    """
+    n = a.shape[-1]
+    factor: list[list[jax.Array | None]] = [[None] * n for _ in range(n)]
+    for j in range(n):
+        diag = a[..., j, j]
+        for k in range(j):
+            diag = diag - jnp.square(factor[j][k])
+        factor[j][j] = jnp.sqrt(diag)
+        for i in range(j + 1, n):
+            entry = a[..., i, j]
+            for k in range(j):
+                entry = entry - factor[i][k] * factor[j][k]
+            factor[i][j] = entry / factor[j][j]
+    return factor
+
+
+def cho_solve_unrolled(factor: list[list[jax.Array | None]], b: jax.Array) -> jax.Array:
+    """``(L Lᵀ)⁻¹ b`` for ``b [..., n, m]`` and a :func:`cholesky_unrolled` factor ``L``:
+    forward then back substitution, written out for a static ``n``."""
+    n = len(factor)
+    y: list[jax.Array] = []
+    for i in range(n):
+        row = b[..., i, :]
+        for k in range(i):
+            row = row - factor[i][k][..., None] * y[k]
+        y.append(row / factor[i][i][..., None])
+    x: list[jax.Array | None] = [None] * n
+    for i in reversed(range(n)):
+        row = y[i]
+        for k in range(i + 1, n):
+            row = row - factor[k][i][..., None] * x[k]
+        x[i] = row / factor[i][i][..., None]
+    return jnp.stack(x, axis=-2)
+
+
 def batch_posterior(
-    x: jax.Array, f: jax.Array, amplitude, lengthscale, noise
+    x: jax.Array, f: jax.Array, amplitude, lengthscale, noise, *, unroll: bool | None = None
 ) -> tuple[jax.Array, jax.Array]:
     """Batch GP posterior of the latent subgoals over a set of states (Eq. batch).
 
     ``E[Z | S, F] = C (C + σ²I)⁻¹ F`` and ``V[Z | S, F] = diag(C − C (C + σ²I)⁻¹ C)``, with
     ``C_ij = κ(s_i, s_j)``, through one Cholesky factorisation of ``C + σ²I`` that serves the
-    mean of every latent dimension and the variance at once.
+    mean of every latent dimension and the variance at once. Up to ``UNROLL_MAX`` states per
+    set the factorisation and solves are unrolled into fusible elementwise operations
+    (:func:`cholesky_unrolled`); larger sets use ``jax.scipy.linalg.cho_factor``.
 
     Unlike the official code (which hands ``C + σ²I`` itself to ``torch.cholesky_solve``
     where the Cholesky factor is expected, shrinking the posterior to ≈ 0.36·F at its
@@ -128,6 +176,8 @@ def batch_posterior(
       amplitude: γ² > 0, scalar or broadcastable to ``[...]``.
       lengthscale: ℓ > 0, scalar or broadcastable to ``[...]``.
       noise: σ² > 0 (a variance), scalar or broadcastable to ``[...]``.
+      unroll: factorise with :func:`cholesky_unrolled` (``True``) or ``cho_factor``
+        (``False``); ``None`` (default) unrolls for ``N <= UNROLL_MAX``.
 
     Returns:
       ``(mean [..., N, d], var [..., N])``: the posterior mean z of every latent dimension,
@@ -144,10 +194,14 @@ def batch_posterior(
     cov = matern32(x, x, amplitude, lengthscale)  # [..., N, N]
     n = x.shape[-2]
     sigma2 = _hyper(noise, x.ndim - 2, "noise", x.shape[:-2])
-    factor = cho_factor(cov + sigma2 * jnp.eye(n, dtype=cov.dtype), lower=True)
+    gram = cov + sigma2 * jnp.eye(n, dtype=cov.dtype)
     d = f.shape[-1]
     # One pair of triangular solves for [F | C]: (C+σ²I)⁻¹F and (C+σ²I)⁻¹C.
-    solved = cho_solve(factor, jnp.concatenate([f.astype(cov.dtype), cov], axis=-1))
+    rhs = jnp.concatenate([f.astype(cov.dtype), cov], axis=-1)
+    if (n <= UNROLL_MAX) if unroll is None else unroll:
+        solved = cho_solve_unrolled(cholesky_unrolled(gram), rhs)
+    else:
+        solved = cho_solve(cho_factor(gram, lower=True), rhs)
     alpha, w = solved[..., :d], solved[..., d:]
     mean = cov @ alpha
     # diag(C W) = Σ_j C_ij W_ji; C is symmetric.

@@ -154,9 +154,10 @@ class Programs:
         resume) goes to a ``fori_loop`` program with a traced bound, compiled on first use or
         here with ``partial=True``. Both run the same step function, so the split never
         changes the result. ``evaluation=False`` skips the evaluation program (benchmarks;
-        the second element is then ``None`` until a later call compiles it). The programs are lowered one after the other and compiled in
-        parallel threads, meant for the GPU host's spare cores (compile dominates a short GPU
-        run's wall time; whether the threads shorten it there is not yet measured).
+        the second element is then ``None`` until a later call compiles it). The programs
+        are lowered one after the other and compiled in parallel threads, meant for the GPU
+        host's spare cores (compile dominates a short GPU run's wall time; whether the
+        threads shorten it there is not yet measured).
         """
         todo = {}
         if self._full is None:

@@ -71,7 +71,7 @@ def test_matern32_diagonal_gradient_is_finite_and_zero():
 @settings(max_examples=12, deadline=None)
 @given(
     batch=st.sampled_from(BATCHES),
-    n=st.sampled_from([1, 3, 8]),
+    n=st.sampled_from([1, 3, 8, 12]),  # 12: past UNROLL_MAX, the LAPACK path
     d=st.sampled_from([1, 2]),
     seed=st.integers(0, 2**31 - 1),
     log_amp=st.floats(-1.0, 1.0),
@@ -90,6 +90,53 @@ def test_batch_posterior_matches_numpy(batch, n, d, seed, log_amp, log_ell, log_
         want_mean, want_var = posterior_ref(xi, fi, amp, ell, noise)
         np.testing.assert_allclose(np.asarray(mean).reshape(-1, n, d)[i], want_mean, atol=1e-4)
         np.testing.assert_allclose(np.asarray(var).reshape(-1, n)[i], want_var, atol=1e-4)
+
+
+def test_unrolled_cholesky_matches_lapack_in_values_and_gradients(rng):
+    """The unrolled factorisation (windows up to UNROLL_MAX states) against
+    jax.scipy.linalg.cho_factor / cho_solve, values and gradients, at every small n."""
+    from jax.scipy.linalg import cho_factor, cho_solve
+
+    for n in range(1, gp.UNROLL_MAX + 1):
+        x = rng.normal(size=(5, n, 3)).astype(np.float32)
+        b = rng.normal(size=(5, n, 2)).astype(np.float32)
+
+        def gram(x):
+            return gp.matern32(x, x, 1.2, 0.9) + 0.1 * jnp.eye(x.shape[-2])
+
+        def unrolled(x, b):
+            factor = gp.cholesky_unrolled(gram(x))
+            return gp.cho_solve_unrolled(factor, b)
+
+        def lapack(x, b):
+            return cho_solve(cho_factor(gram(x), lower=True), b)
+
+        np.testing.assert_allclose(unrolled(x, b), lapack(x, b), rtol=1e-4, atol=1e-5)
+        factor = gp.cholesky_unrolled(gram(x))
+        dense = np.zeros((5, n, n), np.float32)
+        for i in range(n):
+            for j in range(i + 1):
+                dense[:, i, j] = factor[i][j]
+        np.testing.assert_allclose(dense, np.linalg.cholesky(np.asarray(gram(x))), atol=1e-5)
+        g_unrolled = jax.grad(lambda x, b: jnp.sum(unrolled(x, b) ** 2), argnums=(0, 1))(x, b)
+        g_lapack = jax.grad(lambda x, b: jnp.sum(lapack(x, b) ** 2), argnums=(0, 1))(x, b)
+        for a, c in zip(g_unrolled, g_lapack, strict=True):
+            np.testing.assert_allclose(a, c, rtol=2e-3, atol=2e-4)
+
+
+def test_small_windows_compile_without_a_solver_call(rng):
+    """HLPS's 3-state windows: no LAPACK/cuSOLVER custom call in the posterior's program,
+    forward or backward (a call per batch of tiny matrices breaks fusion); above UNROLL_MAX
+    the factorisation is a solver call."""
+
+    def program(n):
+        x = jnp.zeros((4, n, 3))
+        f = jnp.zeros((4, n, 2))
+        loss = lambda x, f: jnp.sum(gp.batch_posterior(x, f, 1.0, 1.0, 0.1)[0])  # noqa: E731
+        return jax.jit(jax.grad(loss, argnums=(0, 1))).lower(x, f).as_text()
+
+    assert "custom_call" not in program(3)
+    assert "custom_call" in program(gp.UNROLL_MAX + 1)
 
 
 def test_batch_posterior_matches_tinygp(rng):
