@@ -76,6 +76,12 @@ class TrainConfig:
     same name resumes it. ``init_from``: an HLPS run (a name under ``runs_dir``, or a path)
     whose latest checkpoint initialises this run's encoder, GP layer and low-level learner
     (the paper's transfer, e.g. Ant Fall → Ant Push); everything else starts fresh.
+    ``time_limit``: wall seconds for one call of the trainer, compile included (0: none). The
+    run stops at the last evaluation-interval boundary whose next interval (timed as the one
+    before, its evaluation and checkpoint included) would overrun it, with a checkpoint, so
+    the same command resumes it; for time-boxed jobs (a 9-minute GPU command, a cluster slot)
+    instead of a kill that loses the interval in flight. Not part of a run's identity: a run
+    resumes under any ``time_limit``.
     """
 
     task: str = "antmaze"
@@ -94,6 +100,7 @@ class TrainConfig:
     run: str = ""
     runs_dir: str = "runs"
     init_from: str = ""
+    time_limit: float = 0.0
     env: EnvConfig = EnvConfig()
     sac: SACConfig = SACConfig()
     td3: TD3Config = TD3Config()
@@ -132,6 +139,8 @@ class TrainConfig:
         for name in ("steps", "seeds", "num_envs", "batch_size", "eval_every", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.time_limit < 0:
+            raise ValueError(f"time_limit must be >= 0 seconds (0: none), got {self.time_limit}")
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
         if self.learning_starts < 0:

@@ -431,8 +431,10 @@ def _rows(config, agent, env_steps, sums, evals, sps, wall):
 
 
 def make_train(config: TrainConfig, env=None, agent=None):
-    """``train(rng=None, run_dir=None, progress=False, log=print, steps=None) →
-    (TrainState, rows)``; ``steps`` overrides ``config.steps`` (same compiled programs).
+    """``train(rng=None, run_dir=None, progress=False, log=print, steps=None,
+    time_limit=None) → (TrainState, rows)``; ``steps`` and ``time_limit`` override the
+    config's (same compiled programs). ``train.stopped_early`` is set after each call: True
+    when the time limit ended it before ``steps``.
 
     Without ``run_dir`` nothing is written. With it: ``config.json``, ``metrics.csv``,
     TensorBoard events and orbax checkpoints go there, and an existing checkpoint is resumed.
@@ -440,8 +442,12 @@ def make_train(config: TrainConfig, env=None, agent=None):
     """
     programs = Programs(config, env, agent)
 
-    def train(rng=None, run_dir=None, progress: bool = False, log=print, steps=None):
+    def train(
+        rng=None, run_dir=None, progress: bool = False, log=print, steps=None, time_limit=None
+    ):
         cfg = config if steps is None else dataclasses.replace(config, steps=steps)
+        limit = cfg.time_limit if time_limit is None else time_limit
+        train.stopped_early = False
         rng = jax.random.PRNGKey(cfg.seed) if rng is None else rng
         n_envs, total, per_interval = cfg.num_envs, cfg.train_steps, cfg.interval_steps
         if total * n_envs != cfg.steps:
@@ -452,7 +458,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
         checkpointer = run_log = None
         state = None
         last_ckpt = None
-        t_compile = time.perf_counter()
+        t_compile = t_call = time.perf_counter()
         if run_dir is not None:
             run_dir = Path(run_dir)
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -498,10 +504,26 @@ def make_train(config: TrainConfig, env=None, agent=None):
         bar = _progress(progress, total * n_envs, step * n_envs)
         t_start = time.perf_counter()
         intervals_done = 0
+        last_interval_s = None  # the previous interval's wall time, eval and save included
         try:
             while step < total:
                 n = min((step // per_interval + 1) * per_interval, total) - step
                 t0 = time.perf_counter()
+                if limit and last_interval_s is not None:
+                    predicted = last_interval_s * n / per_interval
+                    if t0 - t_call + predicted > limit:
+                        if checkpointer is not None and last_ckpt != step:
+                            checkpointer.save(
+                                step, state, {"env_steps": step * n_envs, "step": step}
+                            )
+                            last_ckpt = step
+                        log(
+                            f"time limit {limit:g} s: stopped at env step {step * n_envs} of "
+                            f"{total * n_envs} (the next interval would end at "
+                            f"{t0 - t_call + predicted:.0f} s); run the same command to resume"
+                        )
+                        train.stopped_early = True
+                        break
                 state, sums = interval(state, n)
                 sums = jax.device_get(sums)
                 dt = time.perf_counter() - t0
@@ -531,6 +553,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
                 ):
                     checkpointer.save(step, state, {"env_steps": env_steps, "step": step})
                     last_ckpt = step
+                last_interval_s = time.perf_counter() - t0
                 success = np.mean([r["success_eval_goal"] for r in rows])
                 if bar is not None:
                     bar.update(env_steps, sps, success)
@@ -548,6 +571,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
         return state, rows_all
 
     train.programs = programs
+    train.stopped_early = False
     return train
 
 
@@ -683,11 +707,12 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
         return
     with open(path) as f:
         saved = TrainConfig.from_dict(json.load(f))
-    diff = [k for k in changed_fields(saved, config) if k not in ("steps", "run", "runs_dir")]
+    ignored = ("steps", "run", "runs_dir", "time_limit")
+    diff = [k for k in changed_fields(saved, config) if k not in ignored]
     if diff:
         raise ValueError(
             f"run {config.run_name!r} exists at {run_dir} with different {', '.join(diff)}; "
-            "allowed: the same options (any steps) to resume, or a new --run"
+            "allowed: the same options (any steps or time limit) to resume, or a new --run"
         )
 
 
@@ -711,6 +736,9 @@ def main(argv=None) -> int:
     )
     try:
         train(run_dir=run_dir, progress=not args.quiet and sys.stdout.isatty())
+        if train.stopped_early:
+            print(f"stopped by --time-limit: {run_dir / 'metrics.csv'}; rerun to resume")
+            return 0
     except TrainingDiverged as err:
         sys.stderr.write(f"training stopped: {err}\n")
         return 1

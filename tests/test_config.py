@@ -172,6 +172,7 @@ def test_changed_fields_lists_dotted_names_in_field_order():
         ("--env.random-start maybe", "expected true or false"),
         ("--sac.hidden 64,x", "expected comma-separated integers"),
         ("--utd 0", "> 0"),
+        ("--time-limit=-60", "time_limit must be >= 0 seconds (0: none)"),
         ("--env.reward shaped", "allowed: dense, sparse"),
         ("--sac.gamma 1.0", "[0, 1)"),
         ("--sac.hidden 0,64", "positive layer widths"),

@@ -128,6 +128,24 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(point_run, tmp_path):
     assert steps == [1204, 1204, 2000, 2000, 4000, 4000]
 
 
+def test_time_limit_stops_at_an_interval_boundary_with_a_checkpoint_and_resumes(
+    point_run, tmp_path
+):
+    """A time limit shorter than one interval: the first interval still runs (no timing to
+    predict from), then the run stops before the second with a checkpoint; the same call
+    again resumes and ends bit-identical to the uninterrupted run."""
+    fn, logs = point_run["train"], []
+    state, rows = fn(run_dir=tmp_path / "t", time_limit=1e-6, log=logs.append)
+    assert fn.stopped_early
+    assert [r["env_steps"] for r in rows] == [2000, 2000]
+    assert any("time limit" in line and "stopped at env step 2000 of 4000" in line for line in logs)
+    assert checkpoint.Checkpointer(tmp_path / "t" / "checkpoints").latest_step() == 500
+    resumed, rows = fn(run_dir=tmp_path / "t", log=lambda *_: None)
+    assert not fn.stopped_early
+    assert [r["env_steps"] for r in rows] == [4000, 4000]
+    assert leaves_equal(resumed, point_run["state"])
+
+
 def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path):
     state = point_run["state"]
     ckpt = checkpoint.Checkpointer(tmp_path / "ckpt")

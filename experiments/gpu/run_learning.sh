@@ -17,13 +17,16 @@ export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64}
 run=${TASK}_hlps_gpu
 args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
-      --steps "${STEPS:-600064}" --eval-every "${EVAL:-150000}"
+      --steps "${STEPS:-600064}" --eval-every "${EVAL:-50000}"
       --utd "$(python3 -c "print($UPD / $N)")" --batch-size "$((128 * N / UPD))"
       --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
-      --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir /tmp/runs --run "$run" --quiet)
+      --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir /tmp/runs --run "$run" --quiet
+      --time-limit "${TIME_LIMIT:-540}")
 echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
 echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
-timeout "${TRAIN_TIMEOUT:-520}" python3 -m hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
+# --time-limit ends the run at the last interval boundary that fits (its evaluation done);
+# the timeout is only a guard (#8 lost its 300 k interval to a bare timeout).
+timeout "${TRAIN_TIMEOUT:-565}" python3 -m hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
 echo "train rc=$?"; grep -v -i warp "$OUT/train.log" | tail -15
 # At most 8 files come back: the metrics, config and log as they are, the latents as one tar.
 cp /tmp/runs/$run/metrics.csv "$OUT/metrics.csv" 2>/dev/null
