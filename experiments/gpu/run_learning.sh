@@ -11,13 +11,15 @@
 # with experiments.paper.collect into results/table3-gpu/, write its manifest.json (device,
 # command) and run `make figures` here (results/table3-gpu/README.md says how it was done).
 # Usage on the device, from the repo root with .whl carried:
-#   TASK=antmaze NOISE=0.0 STEPS=600064 bash experiments/gpu/run_learning.sh
+#   TASK=antmaze NOISE=0.0 UPD=256 bash experiments/gpu/run_learning.sh
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
-TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64}
+TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64} EVAL=${EVAL:-50000}
+# Whole evaluation intervals (else the trainer also compiles its partial-interval program).
+STEPS=${STEPS:-$(python3 -c "print(12 * max(1, round($EVAL / $N)) * $N)")}
 run=${TASK}_hlps_gpu
 args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
-      --steps "${STEPS:-600064}" --eval-every "${EVAL:-50000}"
+      --steps "$STEPS" --eval-every "$EVAL"
       --utd "$(python3 -c "print($UPD / $N)")" --batch-size "$((128 * N / UPD))"
       --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
       --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir /tmp/runs --run "$run" --quiet
