@@ -82,6 +82,10 @@ class TrainConfig:
     the same command resumes it; for time-boxed jobs (a 9-minute GPU command, a cluster slot)
     instead of a kill that loses the interval in flight. Not part of a run's identity: a run
     resumes under any ``time_limit``.
+    ``devices``: ``"1"`` (default), ``"all"`` or a count: the seed axis is sharded over that
+    many local devices (``jax.sharding``; ``seeds`` must be a multiple of it). Per-seed
+    results are those of a one-device run up to float tolerance; not part of a run's
+    identity either (a run resumes on any number of devices).
     """
 
     task: str = "antmaze"
@@ -101,6 +105,7 @@ class TrainConfig:
     runs_dir: str = "runs"
     init_from: str = ""
     time_limit: float = 0.0
+    devices: str = "1"
     env: EnvConfig = EnvConfig()
     sac: SACConfig = SACConfig()
     td3: TD3Config = TD3Config()
@@ -139,6 +144,13 @@ class TrainConfig:
         for name in ("steps", "seeds", "num_envs", "batch_size", "eval_every", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):
+            raise ValueError(f"devices {self.devices!r}; allowed: 'all' or an integer >= 1")
+        if self.devices.isdigit() and self.seeds % int(self.devices):
+            raise ValueError(
+                f"seeds {self.seeds} do not split over {self.devices} devices; allowed: "
+                "seeds a multiple of devices"
+            )
         if self.time_limit < 0:
             raise ValueError(f"time_limit must be >= 0 seconds (0: none), got {self.time_limit}")
         if self.checkpoint_every < 1:

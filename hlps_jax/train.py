@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from hlps_jax.agents import FlatAgent, HLPSAgent
 from hlps_jax.checkpoint import Checkpointer
@@ -143,6 +144,39 @@ class Programs:
         self.interval_full = jax.jit(self._interval_full, donate_argnums=0, compiler_options=opts)
         self.evaluate = jax.jit(self._evaluate, compiler_options=opts)
         self._full = self._partial = self._evaluate_compiled = None
+        self.mesh = self._mesh()
+
+    # --- devices ------------------------------------------------------------------------
+    def _mesh(self) -> Mesh | None:
+        """A 1-D ``("seeds",)`` mesh over the configured local devices, or ``None`` for one
+        device (then nothing is placed explicitly and the programs are exactly the
+        single-device ones)."""
+        available = jax.local_devices()
+        wanted = self.config.devices
+        count = len(available) if wanted == "all" else int(wanted)
+        if count > len(available):
+            raise ValueError(
+                f"devices {wanted}: only {len(available)} local "
+                f"{available[0].platform} device(s); allowed: 'all' or 1..{len(available)}"
+            )
+        if self.config.seeds % count:
+            raise ValueError(
+                f"seeds {self.config.seeds} do not split over {count} devices; allowed: "
+                "seeds a multiple of devices"
+            )
+        return None if count == 1 else Mesh(np.array(available[:count]), ("seeds",))
+
+    def place(self, state: TrainState) -> TrainState:
+        """Put ``state`` on the devices: per-seed leaves (``[S, ...]``) sharded over the
+        mesh's seed axis, the step counter replicated; on one device, ``device_put``."""
+        if self.mesh is None:
+            return jax.device_put(state)
+        seeds = NamedSharding(self.mesh, PartitionSpec("seeds"))
+        replicated = NamedSharding(self.mesh, PartitionSpec())
+        return TrainState(
+            step=jax.device_put(state.step, replicated),
+            seeds=jax.tree.map(lambda x: jax.device_put(x, seeds), state.seeds),
+        )
 
     def compiled(self, state: TrainState, partial: bool = False, evaluation: bool = True):
         """Ahead-of-time compiled ``(run_interval, evaluate)`` for states like ``state``,
@@ -467,7 +501,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
             if last_ckpt is not None:
                 like = jax.eval_shape(programs.init, rng)
                 state, meta = checkpointer.restore(like, last_ckpt)
-                state = jax.device_put(state)
+                state = programs.place(state)
                 log(f"resumed {run_dir} from env step {meta['env_steps']}")
             with open(run_dir / "config.json.tmp", "w") as f:
                 json.dump(cfg.to_dict(), f, indent=2)
@@ -484,6 +518,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
             if cfg.init_from:
                 state = transfer(programs, state, cfg)
                 log(f"encoder, GP layer and low level initialised from {cfg.init_from}")
+            state = programs.place(state)
         step = int(state.step)
         # A partial interval comes at a resume inside an interval or at an uneven end.
         partial = step % per_interval != 0 or total % per_interval != 0
@@ -707,12 +742,12 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
         return
     with open(path) as f:
         saved = TrainConfig.from_dict(json.load(f))
-    ignored = ("steps", "run", "runs_dir", "time_limit")
+    ignored = ("steps", "run", "runs_dir", "time_limit", "devices")
     diff = [k for k in changed_fields(saved, config) if k not in ignored]
     if diff:
         raise ValueError(
             f"run {config.run_name!r} exists at {run_dir} with different {', '.join(diff)}; "
-            "allowed: the same options (any steps or time limit) to resume, or a new --run"
+            "allowed: the same options (any steps, time limit, devices) to resume, or a new --run"
         )
 
 
