@@ -121,77 +121,54 @@ def main(argv=None) -> None:
 
     rows = []
     shape_b = f"{args.windows}x3x29 ->2, {args.batches} batches"
-    base = benchlib.time_compiled(scan_over_batches(dense_posterior), xs, fs, repeats=args.repeats)
-    ours = benchlib.time_compiled(
-        scan_over_batches(gp.batch_posterior), xs, fs, repeats=args.repeats
-    )
-    for impl, res, ref in (
-        ("dense solve (baseline)", base, None),
-        ("cholesky, unrolled (ours)", ours, base),
-    ):
-        diff = None
-        if ref is not None:
-            diff = max(
-                float(jnp.max(jnp.abs(a - b)))
-                for a, b in zip(
-                    jax.tree.leaves(res["output"][1]),
-                    jax.tree.leaves(ref["output"][1]),
-                    strict=True,
-                )
-            )
-        per_batch = res["median_s"] / args.batches
-        rows.append(
-            {
-                "case": "batch_posterior",
-                "impl": impl,
-                "shape": shape_b,
-                "compile_s": res["compile_s"],
-                "median_s": res["median_s"],
-                "min_s": res["min_s"],
-                "per_call_us": per_batch * 1e6,
-                "windows_per_s": args.windows / per_batch,
-                "speedup": base["median_s"] / res["median_s"],
-                "max_abs_diff": diff,
-            }
-        )
-
     lapack = functools.partial(gp.batch_posterior, unroll=False)
-    unrolled = functools.partial(gp.batch_posterior, unroll=True)
-    timed = {
-        impl: benchlib.time_compiled(scan_over_gradients(fn), xs, fs, repeats=args.repeats)
-        for impl, fn in (
-            ("dense solve (baseline)", dense_posterior),
-            ("cholesky, cho_factor call", lapack),
-            ("cholesky, unrolled (ours)", unrolled),
-        )
+    cases = {
+        "batch_posterior": (
+            scan_over_batches,
+            {
+                "dense solve (baseline)": dense_posterior,
+                "cholesky, unrolled (ours)": gp.batch_posterior,
+            },
+        ),
+        "batch_posterior_grad": (
+            scan_over_gradients,
+            {
+                "dense solve (baseline)": dense_posterior,
+                "cholesky, cho_factor call": lapack,
+                "cholesky, unrolled (ours)": gp.batch_posterior,
+            },
+        ),
     }
-    base = timed["dense solve (baseline)"]
-    for impl, res in timed.items():
-        diff = None
-        if res is not base:
-            diff = max(
-                float(jnp.max(jnp.abs(a - b)))
-                for a, b in zip(
+    for case, (wrap, impls) in cases.items():
+        timed = {
+            impl: benchlib.time_compiled(wrap(fn), xs, fs, repeats=args.repeats)
+            for impl, fn in impls.items()
+        }
+        base = timed["dense solve (baseline)"]
+        for impl, res in timed.items():
+            diff = None
+            if res is not base:
+                pairs = zip(
                     jax.tree.leaves(res["output"][1]),
                     jax.tree.leaves(base["output"][1]),
                     strict=True,
                 )
+                diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in pairs)
+            per_batch = res["median_s"] / args.batches
+            rows.append(
+                {
+                    "case": case,
+                    "impl": impl,
+                    "shape": shape_b,
+                    "compile_s": res["compile_s"],
+                    "median_s": res["median_s"],
+                    "min_s": res["min_s"],
+                    "per_call_us": per_batch * 1e6,
+                    "windows_per_s": args.windows / per_batch,
+                    "speedup": base["median_s"] / res["median_s"],
+                    "max_abs_diff": diff,
+                }
             )
-        per_batch = res["median_s"] / args.batches
-        rows.append(
-            {
-                "case": "batch_posterior_grad",
-                "impl": impl,
-                "shape": shape_b,
-                "compile_s": res["compile_s"],
-                "median_s": res["median_s"],
-                "min_s": res["min_s"],
-                "per_call_us": per_batch * 1e6,
-                "windows_per_s": args.windows / per_batch,
-                "speedup": base["median_s"] / res["median_s"],
-                "max_abs_diff": diff,
-            }
-        )
 
     shape_k = f"{args.trajectories}x{args.steps} ->2"
     base = benchlib.time_compiled(
