@@ -45,7 +45,12 @@ class Checkpointer:
         """Write ``state`` (any pytree of arrays) and the JSON-able ``meta`` as ``step``;
         returns when the checkpoint is complete on disk."""
         leaves = jax.tree.leaves(state)
-        items = {_key(i): np.asarray(x) for i, x in enumerate(leaves) if np.size(x) > 0}
+        # One process: host copies. Several: the global arrays themselves, each process
+        # writing its own slices (orbax's multi-process checkpointing).
+        host = jax.process_count() == 1
+        items = {
+            _key(i): np.asarray(x) if host else x for i, x in enumerate(leaves) if np.size(x) > 0
+        }
         self.manager.save(
             int(step),
             args=ocp.args.Composite(
@@ -62,8 +67,12 @@ class Checkpointer:
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")
         leaves, treedef = jax.tree.flatten(like)
+        # With several processes ``like`` carries the shardings to restore onto.
+        sharded = jax.process_count() > 1
         abstract = {
-            _key(i): jax.ShapeDtypeStruct(x.shape, x.dtype)
+            _key(i): jax.ShapeDtypeStruct(
+                x.shape, x.dtype, sharding=getattr(x, "sharding", None) if sharded else None
+            )
             for i, x in enumerate(leaves)
             if np.prod(x.shape) > 0
         }
@@ -73,8 +82,15 @@ class Checkpointer:
                 state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
             ),
         )
+
+        def empty(x):
+            zeros = np.zeros(x.shape, x.dtype)
+            if not sharded:
+                return zeros
+            return jax.make_array_from_callback(x.shape, x.sharding, lambda idx: zeros[idx])
+
         values = [
-            restored.state[_key(i)] if _key(i) in abstract else np.zeros(x.shape, x.dtype)
+            restored.state[_key(i)] if _key(i) in abstract else empty(x)
             for i, x in enumerate(leaves)
         ]
         for i, (v, x) in enumerate(zip(values, leaves, strict=True)):

@@ -86,6 +86,10 @@ class TrainConfig:
     many local devices (``jax.sharding``; ``seeds`` must be a multiple of it). Per-seed
     results are those of a one-device run up to float tolerance; not part of a run's
     identity either (a run resumes on any number of devices).
+    ``distributed``: start JAX's distributed runtime first (``jax.distributed.initialize``;
+    coordinator ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID``, or a
+    cluster JAX detects, e.g. SLURM), so that ``devices="all"`` spans every host; process 0
+    logs and writes, every process checkpoints its slices.
     """
 
     task: str = "antmaze"
@@ -106,6 +110,7 @@ class TrainConfig:
     init_from: str = ""
     time_limit: float = 0.0
     devices: str = "1"
+    distributed: bool = False
     env: EnvConfig = EnvConfig()
     sac: SACConfig = SACConfig()
     td3: TD3Config = TD3Config()

@@ -151,13 +151,18 @@ class Programs:
         """A 1-D ``("seeds",)`` mesh over the configured local devices, or ``None`` for one
         device (then nothing is placed explicitly and the programs are exactly the
         single-device ones)."""
-        available = jax.local_devices()
+        available = jax.devices()  # every process's devices (= local ones on one host)
         wanted = self.config.devices
         count = len(available) if wanted == "all" else int(wanted)
         if count > len(available):
             raise ValueError(
-                f"devices {wanted}: only {len(available)} local "
+                f"devices {wanted}: only {len(available)} "
                 f"{available[0].platform} device(s); allowed: 'all' or 1..{len(available)}"
+            )
+        if jax.process_count() > 1 and count != len(available):
+            raise ValueError(
+                f"devices {wanted} with {jax.process_count()} processes; allowed: 'all' "
+                f"({len(available)}: every process takes part in every program)"
             )
         if self.config.seeds % count:
             raise ValueError(
@@ -166,16 +171,41 @@ class Programs:
             )
         return None if count == 1 else Mesh(np.array(available[:count]), ("seeds",))
 
+    def shardings(self, state) -> TrainState:
+        """The ``NamedSharding`` of every leaf of a train state (``None`` on one device):
+        per-seed leaves ``[S, ...]`` split over the mesh's seed axis, the step replicated."""
+        if self.mesh is None:
+            return None
+        seeds = NamedSharding(self.mesh, PartitionSpec("seeds"))
+        return TrainState(
+            step=NamedSharding(self.mesh, PartitionSpec()),
+            seeds=jax.tree.map(lambda _: seeds, state.seeds),
+        )
+
     def place(self, state: TrainState) -> TrainState:
-        """Put ``state`` on the devices: per-seed leaves (``[S, ...]``) sharded over the
-        mesh's seed axis, the step counter replicated; on one device, ``device_put``."""
+        """Put a host (or one-device) ``state`` on the devices (:meth:`shardings`); with
+        several processes every process holds the same full state (the init is
+        deterministic) and contributes its devices' slices."""
         if self.mesh is None:
             return jax.device_put(state)
-        seeds = NamedSharding(self.mesh, PartitionSpec("seeds"))
-        replicated = NamedSharding(self.mesh, PartitionSpec())
-        return TrainState(
-            step=jax.device_put(state.step, replicated),
-            seeds=jax.tree.map(lambda x: jax.device_put(x, seeds), state.seeds),
+        if jax.process_count() == 1:
+            return jax.device_put(state, self.shardings(state))
+
+        def global_array(x, sharding):
+            host = np.asarray(x)
+            return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+
+        return jax.tree.map(global_array, state, self.shardings(state))
+
+    def abstract_state(self, rng: jax.Array) -> TrainState:
+        """``jax.ShapeDtypeStruct`` leaves of the train state, with their shardings on a
+        mesh (what a multi-process checkpoint restores into)."""
+        like = jax.eval_shape(self.init, rng)
+        shardings = self.shardings(like)
+        if shardings is None:
+            return like
+        return jax.tree.map(
+            lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), like, shardings
         )
 
     def compiled(self, state: TrainState, partial: bool = False, evaluation: bool = True):
@@ -412,6 +442,16 @@ class Programs:
         return jax.random.fold_in(base, env_steps)
 
 
+def gather(tree):
+    """Host copies (NumPy) of a pytree of arrays; with several processes every process gets
+    the whole of each global array (``process_allgather``), not only its own slices."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
 def robot_xy(state) -> jax.Array:
     """The robot's true x, y ``[..., 2]`` (also for image observations, whose x, y are 0)."""
     physics = state.pipeline_state
@@ -481,6 +521,9 @@ def make_train(config: TrainConfig, env=None, agent=None):
     ):
         cfg = config if steps is None else dataclasses.replace(config, steps=steps)
         limit = cfg.time_limit if time_limit is None else time_limit
+        lead = jax.process_index() == 0  # the one process that logs and writes files
+        if not lead:
+            log, progress = (lambda *_: None), False
         train.stopped_early = False
         rng = jax.random.PRNGKey(cfg.seed) if rng is None else rng
         n_envs, total, per_interval = cfg.num_envs, cfg.train_steps, cfg.interval_steps
@@ -499,20 +542,21 @@ def make_train(config: TrainConfig, env=None, agent=None):
             checkpointer = Checkpointer(run_dir / "checkpoints")
             last_ckpt = checkpointer.latest_step()
             if last_ckpt is not None:
-                like = jax.eval_shape(programs.init, rng)
-                state, meta = checkpointer.restore(like, last_ckpt)
-                state = programs.place(state)
+                state, meta = checkpointer.restore(programs.abstract_state(rng), last_ckpt)
+                if jax.process_count() == 1:  # several processes: restored onto the mesh
+                    state = programs.place(state)
                 log(f"resumed {run_dir} from env step {meta['env_steps']}")
-            with open(run_dir / "config.json.tmp", "w") as f:
-                json.dump(cfg.to_dict(), f, indent=2)
-            os.replace(run_dir / "config.json.tmp", run_dir / "config.json")
-            from hlps_jax.logs import RunLog
+            if lead:
+                with open(run_dir / "config.json.tmp", "w") as f:
+                    json.dump(cfg.to_dict(), f, indent=2)
+                os.replace(run_dir / "config.json.tmp", run_dir / "config.json")
+                from hlps_jax.logs import RunLog
 
-            run_log = RunLog(
-                run_dir,
-                None if last_ckpt is None else last_ckpt * n_envs,
-                columns=log_columns(programs.agent),
-            )
+                run_log = RunLog(
+                    run_dir,
+                    None if last_ckpt is None else last_ckpt * n_envs,
+                    columns=log_columns(programs.agent),
+                )
         if state is None:
             state = programs.init(rng)
             if cfg.init_from:
@@ -528,7 +572,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
             f"compiled in {time.perf_counter() - t_compile:.1f} s"
             + (f" (XLA compilation cache: {cache})" if cache else "")
         )
-        one_seed = jax.tree.map(lambda x: x[0], state.seeds)
+        one_seed = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.seeds)
         # Losses first, so a divergence is reported by the term where it shows first.
         metric_keys = sorted(
             programs._update_metrics_shape(one_seed), key=lambda k: "loss" not in k
@@ -560,7 +604,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
                         train.stopped_early = True
                         break
                 state, sums = interval(state, n)
-                sums = jax.device_get(sums)
+                sums = gather(sums)
                 dt = time.perf_counter() - t0
                 step += n
                 env_steps = step * n_envs
@@ -570,10 +614,10 @@ def make_train(config: TrainConfig, env=None, agent=None):
                     env_steps,
                     None if last_ckpt is None else last_ckpt * n_envs,
                 )
-                evals, traces = jax.device_get(
-                    evaluate(state.seeds.agent, programs.eval_key(env_steps))
+                evals, traces = gather(
+                    evaluate(state.seeds.agent, np.asarray(programs.eval_key(env_steps)))
                 )
-                if run_dir is not None and traces:
+                if run_dir is not None and traces and lead:
                     _save_latents(run_dir / "latents", env_steps, cfg, traces)
                 sps = n * n_envs * cfg.seeds / dt
                 rows = _rows(
@@ -742,7 +786,7 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
         return
     with open(path) as f:
         saved = TrainConfig.from_dict(json.load(f))
-    ignored = ("steps", "run", "runs_dir", "time_limit", "devices")
+    ignored = ("steps", "run", "runs_dir", "time_limit", "devices", "distributed")
     diff = [k for k in changed_fields(saved, config) if k not in ignored]
     if diff:
         raise ValueError(
@@ -751,12 +795,36 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
         )
 
 
+def init_distributed() -> None:
+    """``jax.distributed.initialize`` from ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``
+    and ``JAX_PROCESS_ID`` where set (else JAX's cluster detection); CPU collectives over
+    gloo, so that CPU processes (the tests) can run the same programs as GPU hosts."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    kwargs = {}
+    for name, key in (("num_processes", "JAX_NUM_PROCESSES"), ("process_id", "JAX_PROCESS_ID")):
+        if os.environ.get(key):
+            try:
+                kwargs[name] = int(os.environ[key])
+            except ValueError:
+                raise ValueError(f"{key}={os.environ[key]!r}; allowed: an integer") from None
+    try:
+        jax.distributed.initialize(**kwargs)
+    except (RuntimeError, ValueError) as err:
+        raise ValueError(
+            f"jax.distributed.initialize failed ({err}); allowed: JAX_COORDINATOR_ADDRESS "
+            "(host:port of process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID set in every "
+            "process, or a cluster that JAX detects"
+        ) from None
+
+
 def main(argv=None) -> int:
     import envs
 
     config, args = parse_args(argv, envs.names())
     run_dir = Path(config.runs_dir) / config.run_name
     try:
+        if config.distributed:
+            init_distributed()
         check_resumable(config, run_dir)
         if config.init_from:
             check_init_from(config)
@@ -765,6 +833,7 @@ def main(argv=None) -> int:
     except ValueError as err:
         sys.stderr.write(f"python -m hlps_jax.train: error: {err}\n")
         return 2
+    lead = jax.process_index() == 0
     print(
         f"task {config.task}  agent {config.agent}  seeds {config.seeds}  envs {config.num_envs}  "
         f"updates/step {config.updates_per_step}  batch {config.batch_size}  run {run_dir}"
@@ -772,7 +841,8 @@ def main(argv=None) -> int:
     try:
         train(run_dir=run_dir, progress=not args.quiet and sys.stdout.isatty())
         if train.stopped_early:
-            print(f"stopped by --time-limit: {run_dir / 'metrics.csv'}; rerun to resume")
+            if lead:
+                print(f"stopped by --time-limit: {run_dir / 'metrics.csv'}; rerun to resume")
             return 0
     except TrainingDiverged as err:
         sys.stderr.write(f"training stopped: {err}\n")
@@ -780,7 +850,8 @@ def main(argv=None) -> int:
     except ValueError as err:  # e.g. --init-from a run whose networks do not fit
         sys.stderr.write(f"python -m hlps_jax.train: error: {err}\n")
         return 2
-    print(f"done: {run_dir / 'metrics.csv'}")
+    if lead:
+        print(f"done: {run_dir / 'metrics.csv'}")
     return 0
 
 

@@ -1,15 +1,22 @@
-"""Seeds sharded over devices (``--devices``): the same per-seed results as one device, up to
-float tolerance, with the state really spread over the mesh; bad device counts are refused.
-Runs in a fresh interpreter with ``--xla_force_host_platform_device_count=2`` (XLA's flag
-must be set before JAX starts)."""
+"""Seeds sharded over devices (``--devices``) and over processes (``--distributed``): the
+same per-seed results as one device up to float tolerance, the state really spread over the
+mesh, resume bit-identical on one host and working across processes; bad device counts are
+refused. Everything runs in fresh interpreters: on one host with
+``--xla_force_host_platform_device_count=2`` (XLA's flag must be set before JAX starts), and
+as two local processes with one CPU device each, joined by ``jax.distributed`` (gloo)."""
 
+import csv
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
+STEPS = 4000  # two evaluation intervals of the point preset (2 seeds x 4 envs)
 
 SCRIPT = r"""
 import json, sys
@@ -20,7 +27,7 @@ from test_train import point_config
 
 out = {}
 for devices in ("1", "2"):
-    fn = train.make_train(point_config(devices=devices, steps=2000))
+    fn = train.make_train(point_config(devices=devices, steps=4000))
     state, rows = fn(log=lambda *_: None)
     if devices == "2":  # stop mid-interval, resume on the mesh: bit-identical to no stop
         run = sys.argv[1] + "/run"
@@ -41,56 +48,107 @@ except ValueError as err:
 print("RESULT" + json.dumps(out))
 """
 
+COMPARED = ("critic_loss", "actor_loss", "train_return", "updates")
 
-def _run(code: str, *args: str) -> subprocess.CompletedProcess:
-    """``python -c code args…`` (or ``python args…`` without code) on two CPU devices."""
-    env = {
-        **os.environ,
-        "JAX_PLATFORMS": "cpu",
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-    }
-    return subprocess.run(
-        [sys.executable, *args] if not code else [sys.executable, "-c", code, *args],
+
+def _env(**extra):
+    return {**os.environ, "JAX_PLATFORMS": "cpu", **extra}
+
+
+def _close(one, two, rtol):
+    assert [(r["env_steps"], r["seed"]) for r in one] == [(r["env_steps"], r["seed"]) for r in two]
+    for a, b in zip(one, two, strict=True):
+        for key in COMPARED:
+            assert abs(a[key] - b[key]) <= rtol * (1.0 + abs(a[key])), (key, a[key], b[key])
+
+
+@pytest.fixture(scope="module")
+def one_host(tmp_path_factory):
+    """The point trainer on one device and on two forced CPU devices (one interpreter)."""
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(tmp_path_factory.mktemp("devices"))],
         cwd=ROOT,
-        env=env,
+        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
         capture_output=True,
         text=True,
         timeout=600,
     )
-
-
-def test_seeds_sharded_over_two_devices_match_one_device_and_resume(tmp_path):
-    proc = _run(SCRIPT, str(tmp_path))
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
-    out = json.loads(line[len("RESULT") :])
+    return json.loads(line[len("RESULT") :])
+
+
+def test_seeds_sharded_over_two_devices_match_one_device_and_resume(one_host):
+    out = one_host
     assert out["1"]["devices"] == [0] and out["2"]["devices"] == [0, 1]
     assert out["2"]["step_devices"] == [0, 1]  # the step counter is replicated
-    one, two = out["1"]["rows"], out["2"]["rows"]
-    assert [(r["env_steps"], r["seed"]) for r in one] == [(r["env_steps"], r["seed"]) for r in two]
-    for a, b in zip(one, two, strict=True):
-        for key in ("critic_loss", "actor_loss", "train_return", "updates"):
-            assert abs(a[key] - b[key]) <= 1e-3 * (1.0 + abs(a[key])), (key, a[key], b[key])
-    assert "only 2 local cpu device(s); allowed: 'all' or 1..2" in out["too_many"]
+    _close(out["1"]["rows"], out["2"]["rows"], rtol=1e-3)
+    assert "only 2 cpu device(s); allowed: 'all' or 1..2" in out["too_many"]
     assert out["resume_identical"] and out["resumed_devices"] == [0, 1]
 
 
-def test_cli_refuses_seeds_that_do_not_split_over_the_devices(tmp_path):
-    proc = _run(
-        "",
-        "-m",
-        "hlps_jax.train",
-        "--task",
-        "point",
-        "--seeds",
-        "3",
-        "--devices",
-        "2",
-        "--runs-dir",
-        str(tmp_path),
-    )
+def _two_processes(run_dir: Path, steps: int) -> list[str]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    args = [
+        sys.executable, "-m", "hlps_jax.train", "--task", "point", "--seeds", "2",
+        "--steps", str(steps), "--devices", "all", "--distributed", "true",
+        "--run", run_dir.name, "--runs-dir", str(run_dir.parent), "--quiet",
+    ]  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            args,
+            cwd=ROOT,
+            env=_env(
+                JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+                JAX_NUM_PROCESSES="2",
+                JAX_PROCESS_ID=str(i),
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    logs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(x[-2000:] for x in logs)
+    return logs
+
+
+def test_two_processes_with_jax_distributed_match_one_device_and_resume(one_host, tmp_path):
+    run = tmp_path / "mp"
+    first = _two_processes(run, STEPS // 2)
+    assert "done:" in first[0] and "done:" not in first[1]  # process 0 alone reports
+    resumed = _two_processes(run, STEPS)
+    assert f"resumed {run} from env step 2000" in resumed[0]
+    with open(run / "metrics.csv") as f:
+        rows = [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
+    _close(one_host["1"]["rows"], rows, rtol=1e-3)  # one device, float tolerance
+    _close(one_host["2"]["rows"], rows, rtol=1e-6)  # the same mesh in one process
+    assert sorted(p.name for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == [
+        "1000",
+        "500",
+    ]
+
+
+def test_cli_refuses_bad_device_setups_before_writing(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "hlps_jax.train", "--task", "point", "--seeds", "3",
+         "--devices", "2", "--runs-dir", str(tmp_path)],
+        cwd=ROOT, env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
     assert proc.returncode == 2
     assert "seeds 3 do not split over 2 devices; allowed: seeds a multiple of devices" in (
         proc.stderr
     )
     assert not any(tmp_path.iterdir())  # nothing written
+    env = {k: v for k, v in _env().items() if not k.startswith("JAX_COORDINATOR")}
+    proc = subprocess.run(
+        [sys.executable, "-m", "hlps_jax.train", "--task", "point", "--distributed", "true",
+         "--runs-dir", str(tmp_path)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "allowed: JAX_COORDINATOR_ADDRESS" in proc.stderr
+    assert not any(tmp_path.iterdir())
