@@ -208,7 +208,9 @@ class Programs:
             lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), like, shardings
         )
 
-    def compiled(self, state: TrainState, partial: bool = False, evaluation: bool = True):
+    def compiled(
+        self, state: TrainState, partial: bool = False, evaluation: bool = True, full: bool = True
+    ):
         """Ahead-of-time compiled ``(run_interval, evaluate)`` for states like ``state``,
         compiled once per :class:`Programs` and reused by every later call.
 
@@ -218,13 +220,15 @@ class Programs:
         resume) goes to a ``fori_loop`` program with a traced bound, compiled on first use or
         here with ``partial=True``. Both run the same step function, so the split never
         changes the result. ``evaluation=False`` skips the evaluation program (benchmarks;
-        the second element is then ``None`` until a later call compiles it). The programs
+        the second element is then ``None`` until a later call compiles it); ``full=False``
+        defers the full-interval program to its first use (a run shorter than one interval
+        never needs it). The programs
         are lowered one after the other and compiled in parallel threads, meant for the GPU
         host's spare cores (compile dominates a short GPU run's wall time; whether the
         threads shorten it there is not yet measured).
         """
         todo = {}
-        if self._full is None:
+        if full and self._full is None:
             todo["_full"] = self.interval_full.lower(state)
         if evaluation and self._evaluate_compiled is None:
             todo["_evaluate_compiled"] = self.evaluate.lower(state.seeds.agent, self.eval_key(0))
@@ -242,6 +246,8 @@ class Programs:
 
         def run_interval(state, n: int):
             if n == self.config.interval_steps:
+                if self._full is None:
+                    self._full = self.interval_full.lower(state).compile()
                 return self._full(state)
             if self._partial is None:
                 self._partial = self.interval.lower(state, jnp.int32(1)).compile()
@@ -566,7 +572,9 @@ def make_train(config: TrainConfig, env=None, agent=None):
         step = int(state.step)
         # A partial interval comes at a resume inside an interval or at an uneven end.
         partial = step % per_interval != 0 or total % per_interval != 0
-        interval, evaluate = programs.compiled(state, partial=partial)
+        # ... and a full one only if some interval of this call runs whole.
+        full = -(-step // per_interval) * per_interval + per_interval <= total
+        interval, evaluate = programs.compiled(state, partial=partial, full=full)
         cache = jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir
         log(
             f"compiled in {time.perf_counter() - t_compile:.1f} s"

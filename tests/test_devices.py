@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-STEPS = 4000  # two evaluation intervals of the point preset (2 seeds x 4 envs)
+STEPS = 2000  # two evaluation intervals of 1000 env steps (point preset: 2 seeds x 4 envs)
 
 SCRIPT = r"""
 import json, sys
@@ -27,11 +27,11 @@ from test_train import point_config
 
 out = {}
 for devices in ("1", "2"):
-    fn = train.make_train(point_config(devices=devices, steps=4000))
+    fn = train.make_train(point_config(devices=devices, steps=2000, eval_every=1000))
     state, rows = fn(log=lambda *_: None)
     if devices == "2":  # stop mid-interval, resume on the mesh: bit-identical to no stop
         run = sys.argv[1] + "/run"
-        fn(run_dir=run, steps=1000, log=lambda *_: None)
+        fn(run_dir=run, steps=600, log=lambda *_: None)
         resumed, _ = fn(run_dir=run, log=lambda *_: None)
         pairs = zip(jax.tree.leaves(resumed), jax.tree.leaves(state))
         out["resume_identical"] = all(bool(np.array_equal(a, b)) for a, b in pairs)
@@ -93,7 +93,7 @@ def _two_processes(run_dir: Path, steps: int) -> list[str]:
         port = s.getsockname()[1]
     args = [
         sys.executable, "-m", "hlps_jax.train", "--task", "point", "--seeds", "2",
-        "--steps", str(steps), "--devices", "all", "--distributed", "true",
+        "--steps", str(steps), "--eval-every", "1000", "--devices", "all", "--distributed", "true",
         "--run", run_dir.name, "--runs-dir", str(run_dir.parent), "--quiet",
     ]  # fmt: skip
     procs = [
@@ -121,13 +121,13 @@ def test_two_processes_with_jax_distributed_match_one_device_and_resume(one_host
     first = _two_processes(run, STEPS // 2)
     assert "done:" in first[0] and "done:" not in first[1]  # process 0 alone reports
     resumed = _two_processes(run, STEPS)
-    assert f"resumed {run} from env step 2000" in resumed[0]
+    assert f"resumed {run} from env step 1000" in resumed[0]
     with open(run / "metrics.csv") as f:
         rows = [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
     _close(one_host["1"]["rows"], rows, rtol=1e-3)  # one device, float tolerance
     _close(one_host["2"]["rows"], rows, rtol=1e-6)  # the same mesh in one process
     assert sorted(p.name for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == [
-        "1000",
+        "250",
         "500",
     ]
 

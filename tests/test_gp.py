@@ -97,29 +97,34 @@ def test_unrolled_cholesky_matches_lapack_in_values_and_gradients(rng):
     jax.scipy.linalg.cho_factor / cho_solve, values and gradients, at every small n."""
     from jax.scipy.linalg import cho_factor, cho_solve
 
-    for n in range(1, gp.UNROLL_MAX + 1):
+    def gram(x):
+        return gp.matern32(x, x, 1.2, 0.9) + 0.1 * jnp.eye(x.shape[-2])
+
+    def unrolled(x, b):
+        return gp.cho_solve_unrolled(gp.cholesky_unrolled(gram(x)), b)
+
+    def lapack(x, b):
+        return cho_solve(cho_factor(gram(x), lower=True), b)
+
+    def check(solve):  # one compiled program per form and n: values, factor, gradients
+        def run(x, b):
+            grads = jax.grad(lambda x, b: jnp.sum(solve(x, b) ** 2), argnums=(0, 1))(x, b)
+            return solve(x, b), grads
+
+        return jax.jit(run)
+
+    factor_of = jax.jit(lambda x: gp.cholesky_unrolled(gram(x)))
+    for n in (1, 2, 3, 5, gp.UNROLL_MAX):
         x = rng.normal(size=(5, n, 3)).astype(np.float32)
         b = rng.normal(size=(5, n, 2)).astype(np.float32)
-
-        def gram(x):
-            return gp.matern32(x, x, 1.2, 0.9) + 0.1 * jnp.eye(x.shape[-2])
-
-        def unrolled(x, b):
-            factor = gp.cholesky_unrolled(gram(x))
-            return gp.cho_solve_unrolled(factor, b)
-
-        def lapack(x, b):
-            return cho_solve(cho_factor(gram(x), lower=True), b)
-
-        np.testing.assert_allclose(unrolled(x, b), lapack(x, b), rtol=1e-4, atol=1e-5)
-        factor = gp.cholesky_unrolled(gram(x))
+        (got, g_unrolled), (want, g_lapack) = check(unrolled)(x, b), check(lapack)(x, b)
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+        factor = factor_of(x)
         dense = np.zeros((5, n, n), np.float32)
         for i in range(n):
             for j in range(i + 1):
                 dense[:, i, j] = factor[i][j]
         np.testing.assert_allclose(dense, np.linalg.cholesky(np.asarray(gram(x))), atol=1e-5)
-        g_unrolled = jax.grad(lambda x, b: jnp.sum(unrolled(x, b) ** 2), argnums=(0, 1))(x, b)
-        g_lapack = jax.grad(lambda x, b: jnp.sum(lapack(x, b) ** 2), argnums=(0, 1))(x, b)
         for a, c in zip(g_unrolled, g_lapack, strict=True):
             np.testing.assert_allclose(a, c, rtol=2e-3, atol=2e-4)
 

@@ -23,7 +23,7 @@ args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
       --utd "$(python3 -c "print($UPD / $N)")" --batch-size "$((128 * N / UPD))"
       --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
       --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir /tmp/runs --run "$run" --quiet
-      --time-limit "${TIME_LIMIT:-540}")
+      --time-limit "${TIME_LIMIT:-540}" --devices "${DEVICES:-1}")
 echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
 echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
 # --time-limit ends the run at the last interval boundary that fits (its evaluation done);
