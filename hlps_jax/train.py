@@ -10,11 +10,12 @@ A shorter last interval (or the first one after a resume) runs the same step in 
 ``fori_loop`` program with a traced bound, compiled only when a run needs it. Python runs
 only between intervals: evaluation (a second compiled program), logging and checkpoints.
 The train state is donated, so the replay buffers are updated in place. Seeds are a
-``vmap`` over everything but the step counter, which stays unbatched so that warm-up
+``vmap`` over everything except the step counter, which stays unbatched so that warm-up
 switches remain real conditionals on the CPU (:func:`hlps_jax.control.branch`; on
-accelerators they become selects), and but the env step, which runs once over all
-seeds × envs as one flat batch: under the seed vmap the auto-reset's conditional would
-become a select.
+accelerators they become selects), and except the env step, which runs once over all
+seeds × envs as one flat batch (under the seed vmap the auto-reset's conditional would
+become a select). ``devices`` shards the seed axis over a device mesh (several hosts with
+``distributed``); one device is the plain single-device program.
 
 Bit-identical resume: the training stream depends only on the train state (agent, buffers,
 env states, per-seed keys, step), never on how the steps are split into calls, and
@@ -148,9 +149,9 @@ class Programs:
 
     # --- devices ------------------------------------------------------------------------
     def _mesh(self) -> Mesh | None:
-        """A 1-D ``("seeds",)`` mesh over the configured local devices, or ``None`` for one
-        device (then nothing is placed explicitly and the programs are exactly the
-        single-device ones)."""
+        """A 1-D ``("seeds",)`` mesh over the configured devices (every process's, after
+        ``jax.distributed.initialize``), or ``None`` for one device (then the programs are
+        exactly the single-device ones)."""
         available = jax.devices()  # every process's devices (= local ones on one host)
         wanted = self.config.devices
         count = len(available) if wanted == "all" else int(wanted)
@@ -222,10 +223,9 @@ class Programs:
         changes the result. ``evaluation=False`` skips the evaluation program (benchmarks;
         the second element is then ``None`` until a later call compiles it); ``full=False``
         defers the full-interval program to its first use (a run shorter than one interval
-        never needs it). The programs
-        are lowered one after the other and compiled in parallel threads, meant for the GPU
-        host's spare cores (compile dominates a short GPU run's wall time; whether the
-        threads shorten it there is not yet measured).
+        never needs it). The programs are lowered one after the other and compiled in
+        parallel threads, meant for the GPU host's spare cores (compile dominates a short
+        GPU run's wall time; whether the threads shorten it there is not yet measured).
         """
         todo = {}
         if full and self._full is None:
