@@ -5,7 +5,9 @@ Each measurement is a fresh ``python -m hlps_jax.train`` process (a cache only p
 processes), with ``JAX_COMPILATION_CACHE_DIR`` pointing at a cache that starts empty; the
 trainer logs ``compiled in … s`` (its interval and evaluation programs, compiled in parallel
 threads) and the process's wall time is timed around it. The cold and the warm run must
-write identical metrics: a cache that changed a result would be a bug.
+write identical metrics: a cache that changed a result would be a bug. Then, in this
+process, the programs of a run shorter than one interval with and without the full-interval
+program (:func:`short_run_programs`).
 
     python -m experiments.bench_compile                          # antmaze, HLPS, 16 envs
     python -m experiments.bench_compile --task pointmaze --runs 3
@@ -56,6 +58,37 @@ def train_once(args, cache: Path, runs_dir: Path, name: str) -> dict:
     with open(runs_dir / name / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     return {"compile_s": float(match.group(1)), "wall_s": wall, "metrics": rows}
+
+
+def short_run_programs(args) -> list[dict]:
+    """A run shorter than one evaluation interval (``make train``'s default shape: 10 000 env
+    steps, intervals of 25 000): compile the programs it needs (the short-interval and the
+    evaluation program) against also compiling the full-interval program, which the trainer
+    did before it deferred that one to its first use (the baseline). In this process, a
+    fresh :class:`Programs` each, persistent cache off; init compiled outside the timing."""
+    import jax
+
+    import envs
+    from hlps_jax.config import parse_args
+    from hlps_jax.train import Programs
+
+    argv = [
+        "--task", args.task, "--agent", args.agent, "--num-envs", str(args.num_envs),
+        "--seeds", str(args.seeds), "--steps", str(args.steps),
+        "--eval-every", str(25 * args.steps),
+    ]  # fmt: skip
+    config, _ = parse_args(argv, envs.names())
+    rows = []
+    for full, what in ((True, "short run: + full-interval program (before)"),
+                       (False, "short run: the programs it runs (now)")):  # fmt: skip
+        programs = Programs(config)
+        state = programs.init(jax.random.PRNGKey(0))
+        t0 = time.perf_counter()
+        programs.compiled(state, partial=True, full=full)
+        rows.append({"what": what, "compile_s": time.perf_counter() - t0, "same_metrics": None})
+        print(rows[-1], flush=True)
+    rows[1]["compile_ratio"] = rows[1]["compile_s"] / rows[0]["compile_s"]
+    return rows
 
 
 def main(argv=None) -> None:
@@ -112,17 +145,18 @@ def main(argv=None) -> None:
             rows.append(row)
             print(row, flush=True)
 
+    short = short_run_programs(args)
     device = benchlib.environment()["device_kind"]
     print(
         f"\ntrainer compile with XLA's persistent cache: {args.task}, {args.agent}, "
         f"{args.num_envs} envs x {args.seeds} seeds, {args.steps} env steps per process ({device})"
     )
     benchlib.print_table(
-        rows,
+        rows + short,
         [
             ("what", "run", "s"),
             ("compile_s", "compile s", ".1f"),
-            ("compile_ratio", "x cold", ".2f"),
+            ("compile_ratio", "x baseline", ".2f"),
             ("wall_s", "process s", ".1f"),
             ("wall_ratio", "x cold", ".2f"),
             ("cache_files", "cache files", "d"),
@@ -138,6 +172,7 @@ def main(argv=None) -> None:
         "seeds": args.seeds,
         "steps": args.steps,
         "rows": rows,
+        "short_run": short,
         "environment": benchlib.environment(),
     }
     print("wrote", benchlib.write_json("compile", record, args.out, args.tag))

@@ -96,10 +96,18 @@ def main(argv=None) -> int:
         except (ValueError, AssertionError):
             print(f"error: --goal {args.goal!r} must be two numbers x,y", file=sys.stderr)
             return 2
-    rows = [
-        {"env_steps": steps, "seed": seed, **stats(arrays, goal)}
-        for steps, seed, arrays in load(args.source)
-    ]
+    try:
+        rows = [
+            {"env_steps": steps, "seed": seed, **stats(arrays, goal)}
+            for steps, seed, arrays in load(args.source)
+        ]
+    except (OSError, EOFError, tarfile.TarError, KeyError, ValueError) as err:
+        print(
+            f"error: {args.source}: not readable latents ({err}); allowed: a latents directory "
+            "or .tgz of step*_seed*.npz files with z, subgoal and xy arrays",
+            file=sys.stderr,
+        )
+        return 2
     if not rows:
         print(f"error: no step*_seed*.npz in {args.source}", file=sys.stderr)
         return 2

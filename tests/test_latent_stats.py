@@ -65,3 +65,9 @@ def test_bad_input_is_an_error(tmp_path, capsys):
     assert "two numbers" in capsys.readouterr().err
     assert latent_stats.main([str(tmp_path)]) == 2  # no npz
     assert "no step" in capsys.readouterr().err
+    (tmp_path / "broken.tgz").write_bytes(b"not a tar archive")
+    assert latent_stats.main([str(tmp_path / "broken.tgz")]) == 2
+    assert "not readable latents" in capsys.readouterr().err
+    np.savez(tmp_path / "step000000001_seed0.npz", z=np.zeros((2, 2, 2)))  # no xy
+    assert latent_stats.main([str(tmp_path)]) == 2
+    assert "with z, subgoal and xy" in capsys.readouterr().err
