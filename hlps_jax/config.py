@@ -62,6 +62,15 @@ class EnvConfig:
         return opts
 
 
+def check_seeds_split(seeds: int, devices: int) -> None:
+    """``ValueError`` unless ``seeds`` shard evenly over ``devices`` (the seed mesh axis)."""
+    if seeds % devices:
+        raise ValueError(
+            f"seeds {seeds} do not split over {devices} devices; allowed: seeds a multiple of "
+            "devices"
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """One training run. Step counts are env steps *per seed* (summed over its envs).
@@ -151,11 +160,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):
             raise ValueError(f"devices {self.devices!r}; allowed: 'all' or an integer >= 1")
-        if self.devices.isdigit() and self.seeds % int(self.devices):
-            raise ValueError(
-                f"seeds {self.seeds} do not split over {self.devices} devices; allowed: "
-                "seeds a multiple of devices"
-            )
+        if self.devices.isdigit():
+            check_seeds_split(self.seeds, int(self.devices))
         if self.time_limit < 0:
             raise ValueError(f"time_limit must be >= 0 seconds (0: none), got {self.time_limit}")
         if self.checkpoint_every < 1:

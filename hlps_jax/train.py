@@ -49,7 +49,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from hlps_jax.agents import FlatAgent, HLPSAgent
 from hlps_jax.checkpoint import Checkpointer
-from hlps_jax.config import HIERARCHICAL, TrainConfig, changed_fields, parse_args
+from hlps_jax.config import (
+    HIERARCHICAL,
+    TrainConfig,
+    changed_fields,
+    check_seeds_split,
+    parse_args,
+)
 from hlps_jax.control import branch
 
 EVAL_SALT = 0x0E7A1
@@ -165,11 +171,7 @@ class Programs:
                 f"devices {wanted} with {jax.process_count()} processes; allowed: 'all' "
                 f"({len(available)}: every process takes part in every program)"
             )
-        if self.config.seeds % count:
-            raise ValueError(
-                f"seeds {self.config.seeds} do not split over {count} devices; allowed: "
-                "seeds a multiple of devices"
-            )
+        check_seeds_split(self.config.seeds, count)  # the config checked a given count
         return None if count == 1 else Mesh(np.array(available[:count]), ("seeds",))
 
     def shardings(self, state) -> TrainState:
