@@ -10,6 +10,12 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 - ``no_block_floor``: the block stops touching the floor.
 - ``no_block_walls``: the block stops touching the wall boxes and border planes (box–box).
 - ``no_block``: the block touches nothing (its pairs with the ant too).
+- ``no_ant_walls``: the ant's spheres (torso, foot tips) stop touching the wall boxes
+  (sphere–box pairs; the border planes, the block and the floor stay).
+- ``pairs<K>`` (a physics option, not a diagnostic): MJX's broad phase keeps the ``K``
+  nearest pairs (bounding spheres) of each collision type (``max_geom_pairs=K``).
+- ``points<K>`` (a physics option): the ``K`` deepest contacts per condim are kept
+  (``max_contact_points=K``; the default is 24).
 
     python -m experiments.bench_contacts              # CPU: antmaze, antpush, antfall, N 64
     python -m experiments.bench_contacts --envs 4096 --tasks antpush   # GPU
@@ -19,6 +25,8 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
+import time
 
 import jax
 import mujoco
@@ -28,14 +36,39 @@ import envs
 from envs.maze import BIT_FLOOR, BIT_WALL
 from experiments import benchlib
 
-VARIANTS = ("full", "no_block_border", "no_block_floor", "no_block_walls", "no_block")
+VARIANTS = (
+    "full",
+    "no_block_border",
+    "no_block_floor",
+    "no_block_walls",
+    "no_block",
+    "no_ant_walls",
+)
+OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
 BIT_BORDER = 16  # a fresh bit for the border planes in the variants that split them off
+BIT_BLOCK_WALL = 32  # a fresh bit: wall boxes that only the block touches (no_ant_walls)
+
+
+def variant_options(variant: str) -> dict:
+    """``envs.make`` physics options of a ``pairs<K>``/``points<K>`` variant, else ``{}``;
+    a ValueError names the allowed variants."""
+    for prefix, option in OPTION_VARIANTS.items():
+        if variant.startswith(prefix) and variant[len(prefix) :].isdigit():
+            k = int(variant[len(prefix) :])
+            if k >= 1:
+                return {option: k}
+    if variant in VARIANTS:
+        return {}
+    raise ValueError(
+        f"variant {variant!r}; allowed: {', '.join(VARIANTS)}, "
+        + ", ".join(f"{p}<K> (K >= 1)" for p in OPTION_VARIANTS)
+    )
 
 
 def variant_model(mj_model: mujoco.MjModel, variant: str) -> mujoco.MjModel:
     """A copy of ``mj_model`` with the ``variant``'s block pairs switched off."""
-    if variant not in VARIANTS:
-        raise ValueError(f"variant {variant!r}; allowed: {', '.join(VARIANTS)}")
+    if variant_options(variant):
+        return copy.deepcopy(mj_model)  # the option is in the env's model already
     m = copy.deepcopy(mj_model)
     names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or "" for i in range(m.ngeom)]
     blocks = [i for i, n in enumerate(names) if n.startswith("block") and n.endswith("_geom")]
@@ -45,6 +78,12 @@ def variant_model(mj_model: mujoco.MjModel, variant: str) -> mujoco.MjModel:
                 m.geom_conaffinity[i] = BIT_BORDER
             elif m.geom_contype[i] & BIT_WALL and i not in blocks:  # the ant's wall geoms
                 m.geom_contype[i] |= BIT_BORDER
+    if variant == "no_ant_walls":
+        for i, n in enumerate(names):
+            if n.startswith("wall_") and not n.startswith("wall_visual"):
+                m.geom_conaffinity[i] = BIT_BLOCK_WALL
+        for i in blocks:
+            m.geom_contype[i] |= BIT_BLOCK_WALL
     for i in blocks:
         if variant == "no_block_floor":
             m.geom_contype[i] &= ~BIT_FLOOR
@@ -56,30 +95,27 @@ def variant_model(mj_model: mujoco.MjModel, variant: str) -> mujoco.MjModel:
     return m
 
 
-def warm_states(env, n: int, warm_steps: int = 20):
-    """``mjx.Data [n]`` after ``warm_steps`` frames of the full model from ``n`` resets (so
-    contacts are realistic); computed once per task and shared by its variants."""
-    full = mjx.put_model(env.mj_model)
-    data = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n)).pipeline_state
-
-    def frames(d):
-        return jax.lax.fori_loop(0, warm_steps, lambda _, d: mjx.step(full, d), d)
-
-    return jax.jit(jax.vmap(frames))(data)
+REPS = 10  # mjx.step calls per timed program
 
 
-def measure(env, variant: str, data, repeats: int) -> dict:
-    """Milliseconds per ``mjx.step`` of the envs in ``data`` (a scan of 10, median of
-    ``repeats``) for ``env``'s model with ``variant`` applied."""
+def variant_program(task: str, variant: str, n: int):
+    """``(compiled, compile_s, reset_data)``: ``REPS`` ``mjx.step`` calls of ``n`` envs of
+    ``task``'s model with ``variant`` applied, compiled for ``n`` reset states."""
+    options = variant_options(variant)
+    env = envs.make(task, **options)
     model = mjx.put_model(variant_model(env.mj_model, variant))
     step = jax.vmap(lambda d: mjx.step(model, d))
-    reps = 10
 
     def chain(d):
-        return jax.lax.scan(lambda d, _: (step(d), None), d, None, length=reps)[0]
+        return jax.lax.scan(lambda d, _: (step(d), None), d, None, length=REPS)[0]
 
-    t_step = benchlib.time_compiled(chain, data, repeats=repeats)
-    return {"step_ms": 1e3 * t_step["median_s"] / reps, "compile_s": t_step["compile_s"]}
+    data = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n)).pipeline_state
+    compiled, compile_s = benchlib.compile_fn(chain, data)
+    return compiled, compile_s, data
+
+
+def _shapes(tree):
+    return [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(tree)]
 
 
 def main(argv=None) -> None:
@@ -90,16 +126,23 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
+    parser.add_argument(
+        "--compile-threads",
+        default="auto",
+        help="programs compiled side by side (auto: one per program on accelerators, 1 on the CPU)",
+    )
     args = parser.parse_args(argv)
     benchlib.no_compilation_cache()
     tasks = [t for t in args.tasks.split(",") if t]
     variants = [v for v in args.variants.split(",") if v]
     bad_tasks = [t for t in tasks if t not in envs.names()]
-    bad_variants = [v for v in variants if v not in VARIANTS]
     if bad_tasks:
         parser.error(f"--tasks {','.join(bad_tasks)}: allowed {', '.join(envs.names())}")
-    if bad_variants:
-        parser.error(f"--variants {','.join(bad_variants)}: allowed {', '.join(VARIANTS)}")
+    for v in variants:
+        try:
+            variant_options(v)
+        except ValueError as e:
+            parser.error(f"--variants: {e}")
     if args.envs < 1 or args.repeats < 1:
         parser.error("--envs and --repeats must be >= 1")
     rows = []
@@ -109,23 +152,46 @@ def main(argv=None) -> None:
             "benchmark": "contacts",
             "envs": args.envs,
             "rows": rows,
+            "compile_wall_s": compile_wall_s,
             "environment": benchlib.environment(),
         }
 
-    ant_env = envs.make("ant")
-    ant = measure(ant_env, "full", warm_states(ant_env, args.envs), args.repeats)
-    rows.append({"task": "ant", "variant": "full", **ant, "of_ant": 1.0})
-    print(rows[-1], flush=True)
-    for task in tasks:
-        env = envs.make(task)
-        data = warm_states(env, args.envs)
-        for variant in variants:
-            r = measure(env, variant, data, args.repeats)
-            rows.append(
-                {"task": task, "variant": variant, **r, "of_ant": ant["step_ms"] / r["step_ms"]}
-            )
-            print(rows[-1], flush=True)
-            benchlib.write_json("contacts", record(), args.out, args.tag)  # partial rows survive
+    names = [("ant", "full")] + [(t, v) for t in tasks for v in variants if v != "full"]
+    names += [(t, "full") for t in tasks]
+    jobs = {name: functools.partial(variant_program, *name, args.envs) for name in set(names)}
+    threads = benchlib.compile_threads(args.compile_threads, len(jobs))
+    start = time.perf_counter()
+    programs = benchlib.compile_all(jobs, threads)
+    compile_wall_s = time.perf_counter() - start
+    print(f"compiled {len(jobs)} programs in {compile_wall_s:.1f} s ({threads} threads)")
+
+    def warm(name):
+        """States after 2 x REPS frames of the task as built (so contacts are realistic),
+        shared by its variants; a variant whose contact arrays differ warms itself."""
+        task, variant = name
+        full, _, data = programs[(task, "full")]
+        own, _, own_data = programs[name]
+        if _shapes(own_data) == _shapes(data):
+            return full(full(data))
+        return own(own(own_data))
+
+    ant_ms = None
+    for name in [("ant", "full")] + [(t, v) for t in tasks for v in variants]:
+        compiled, compile_s, _ = programs[name]
+        t = benchlib.time_call(compiled, warm(name), repeats=args.repeats, compile_s=compile_s)
+        step_ms = 1e3 * t["median_s"] / REPS
+        ant_ms = ant_ms or step_ms
+        rows.append(
+            {
+                "task": name[0],
+                "variant": name[1],
+                "step_ms": step_ms,
+                "compile_s": compile_s,
+                "of_ant": ant_ms / step_ms,
+            }
+        )
+        print(rows[-1], flush=True)
+        benchlib.write_json("contacts", record(), args.out, args.tag)  # partial rows survive
     print(
         f"\none mjx.step (one RK4 frame) of {args.envs} envs, ms "
         f"({jax.devices()[0].device_kind}); 'x ant' = plain-ant step time / this step time"
