@@ -62,13 +62,20 @@ class EnvConfig:
         return opts
 
 
-def check_seeds_split(seeds: int, devices: int) -> None:
-    """``ValueError`` unless ``seeds`` shard evenly over ``devices`` (the seed mesh axis)."""
-    if seeds % devices:
+def mesh_shape(seeds: int, num_envs: int, devices: int) -> tuple[int, int]:
+    """``(seed_devices, env_devices)`` of the ``("seeds", "envs")`` mesh over ``devices``:
+    the seed axis takes ``gcd(seeds, devices)`` devices (seeds never communicate), the env
+    axis the rest, which must divide ``num_envs`` (one seed over 8 GPUs: 1 × 8, its envs
+    split 8 ways; 10 seeds over 4: 2 × 2). ``ValueError`` when the envs do not split."""
+    seed_devices = math.gcd(seeds, devices)
+    env_devices = devices // seed_devices
+    if num_envs % env_devices:
         raise ValueError(
-            f"seeds {seeds} do not split over {devices} devices; allowed: seeds a multiple of "
-            "devices"
+            f"{seeds} seeds x {num_envs} envs do not split over {devices} devices: the seed "
+            f"axis takes gcd(seeds, devices) = {seed_devices}, leaving {env_devices} for the "
+            f"envs; allowed: num_envs a multiple of {env_devices}, or devices dividing seeds"
         )
+    return seed_devices, env_devices
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,8 +98,10 @@ class TrainConfig:
     the same command resumes it; for time-boxed jobs (a 9-minute GPU command, a cluster slot)
     instead of a kill that loses the interval in flight. Not part of a run's identity: a run
     resumes under any ``time_limit``.
-    ``devices``: ``"1"`` (default), ``"all"`` or a count: the seed axis is sharded over that
-    many local devices (``jax.sharding``; ``seeds`` must be a multiple of it). Per-seed
+    ``devices``: ``"1"`` (default), ``"all"`` or a count: the run is sharded over that many
+    devices (``jax.sharding``) on a ``("seeds", "envs")`` mesh: the seeds over
+    ``gcd(seeds, devices)`` of them, each seed's envs (env states, per-env carries, replay
+    rows) over the rest (:func:`mesh_shape`; ``num_envs`` must split). Per-seed
     results are those of a one-device run up to float tolerance; not part of a run's
     identity either (a run resumes on any number of devices).
     ``distributed``: start JAX's distributed runtime first (``jax.distributed.initialize``;
@@ -161,7 +170,7 @@ class TrainConfig:
         if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):
             raise ValueError(f"devices {self.devices!r}; allowed: 'all' or an integer >= 1")
         if self.devices.isdigit():
-            check_seeds_split(self.seeds, int(self.devices))
+            mesh_shape(self.seeds, self.num_envs, int(self.devices))
         if self.time_limit < 0:
             raise ValueError(f"time_limit must be >= 0 seconds (0: none), got {self.time_limit}")
         if self.checkpoint_every < 1:

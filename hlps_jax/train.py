@@ -14,8 +14,9 @@ The train state is donated, so the replay buffers are updated in place. Seeds ar
 switches remain real conditionals on the CPU (:func:`hlps_jax.control.branch`; on
 accelerators they become selects), and except the env step, which runs once over all
 seeds × envs as one flat batch (under the seed vmap the auto-reset's conditional would
-become a select). ``devices`` shards the seed axis over a device mesh (several hosts with
-``distributed``); one device is the plain single-device program.
+become a select). ``devices`` shards the run over a ``("seeds", "envs")`` device mesh
+(seeds first, then each seed's envs; several hosts with ``distributed``); one device is the
+plain single-device program.
 
 Bit-identical resume: the training stream depends only on the train state (agent, buffers,
 env states, per-seed keys, step), never on how the steps are split into calls, and
@@ -47,13 +48,14 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from hlps_jax import replay
 from hlps_jax.agents import FlatAgent, HLPSAgent
 from hlps_jax.checkpoint import Checkpointer
 from hlps_jax.config import (
     HIERARCHICAL,
     TrainConfig,
     changed_fields,
-    check_seeds_split,
+    mesh_shape,
     parse_args,
 )
 from hlps_jax.control import branch
@@ -171,18 +173,51 @@ class Programs:
                 f"devices {wanted} with {jax.process_count()} processes; allowed: 'all' "
                 f"({len(available)}: every process takes part in every program)"
             )
-        check_seeds_split(self.config.seeds, count)  # the config checked a given count
-        return None if count == 1 else Mesh(np.array(available[:count]), ("seeds",))
+        shape = mesh_shape(self.config.seeds, self.config.num_envs, count)  # checked, or now
+        if count == 1:
+            return None
+        return Mesh(np.array(available[:count]).reshape(shape), ("seeds", "envs"))
 
     def shardings(self, state) -> TrainState:
         """The ``NamedSharding`` of every leaf of a train state (``None`` on one device):
-        per-seed leaves ``[S, ...]`` split over the mesh's seed axis, the step replicated."""
+        per-seed leaves ``[S, ...]`` split over the mesh's seed axis; the per-env ones (env
+        states, carries and episode sums ``[S, N, ...]``, replay rows ``[S, N, L, ...]``)
+        also over its env axis; the agent's parameters and optimiser states, the rng and
+        the step are replicated along the env axis (XLA inserts the collectives: an update
+        gathers its sampled batch from every env shard)."""
         if self.mesh is None:
             return None
+        n = self.config.num_envs
         seeds = NamedSharding(self.mesh, PartitionSpec("seeds"))
+        per_env = NamedSharding(self.mesh, PartitionSpec("seeds", "envs"))
+
+        def env_axis(x):
+            return per_env if x.ndim >= 2 and x.shape[1] == n else seeds
+
+        def buffers(tree):
+            def one(node):
+                if isinstance(node, replay.ReplayState):
+                    return node.replace(
+                        data=jax.tree.map(env_axis, node.data),
+                        head=seeds,
+                        size=seeds,
+                    )
+                return seeds
+
+            return jax.tree.map(one, tree, is_leaf=lambda x: isinstance(x, replay.ReplayState))
+
+        s = state.seeds
         return TrainState(
             step=NamedSharding(self.mesh, PartitionSpec()),
-            seeds=jax.tree.map(lambda _: seeds, state.seeds),
+            seeds=s.replace(
+                agent=jax.tree.map(lambda _: seeds, s.agent),
+                buffer=buffers(s.buffer),
+                env_state=jax.tree.map(env_axis, s.env_state),
+                carry=jax.tree.map(env_axis, s.carry),
+                rng=jax.tree.map(lambda _: seeds, s.rng),
+                episode_return=env_axis(s.episode_return),
+                episode_success=env_axis(s.episode_success),
+            ),
         )
 
     def place(self, state: TrainState) -> TrainState:
@@ -393,16 +428,33 @@ class Programs:
 
         return body, acc0
 
+    def _constrain(self, state: TrainState) -> TrainState:
+        """On a mesh, pin ``state`` to :meth:`shardings` (so the loop carry and the result
+        keep the layout the next call is compiled for); a no-op on one device."""
+        if self.mesh is None:
+            return state
+        return jax.lax.with_sharding_constraint(state, self.shardings(state))
+
     def _interval(self, state: TrainState, n_steps: jax.Array):
+        state = self._constrain(state)
         body, acc0 = self._interval_body(state)
-        return jax.lax.fori_loop(0, n_steps, lambda _, c: body(c), (state, acc0))
+        state, acc = jax.lax.fori_loop(0, n_steps, lambda _, c: self._carry(body(c)), (state, acc0))
+        return self._constrain(state), acc
 
     def _interval_full(self, state: TrainState):
+        state = self._constrain(state)
         body, acc0 = self._interval_body(state)
-        carry, _ = jax.lax.scan(
-            lambda c, _: (body(c), None), (state, acc0), None, length=self.config.interval_steps
+        (state, acc), _ = jax.lax.scan(
+            lambda c, _: (self._carry(body(c)), None),
+            (state, acc0),
+            None,
+            length=self.config.interval_steps,
         )
-        return carry
+        return self._constrain(state), acc
+
+    def _carry(self, carry):
+        state, acc = carry
+        return self._constrain(state), acc
 
     # --- evaluation -----------------------------------------------------------------------
     def _evaluate(self, agents, key: jax.Array):

@@ -1,9 +1,10 @@
-"""Seeds sharded over devices (``--devices``) and over processes (``--distributed``): the
-same per-seed results as one device up to float tolerance, the state really spread over the
-mesh, resume bit-identical on one host and working across processes; bad device counts are
-refused. Everything runs in fresh interpreters: on one host with
-``--xla_force_host_platform_device_count=2`` (XLA's flag must be set before JAX starts), and
-as two local processes with one CPU device each, joined by ``jax.distributed`` (gloo)."""
+"""Seeds and envs sharded over devices (``--devices``) and over processes (``--distributed``):
+the same per-seed results as one device up to float tolerance, the state really spread over
+the ``("seeds", "envs")`` mesh (2 seeds x 4 envs on 4 devices: 2 x 2, so both axes are
+split), resume bit-identical on one host and working across processes; bad device counts
+are refused. Everything runs in fresh interpreters: on one host with
+``--xla_force_host_platform_device_count=4`` (XLA's flag must be set before JAX starts), and
+as two local processes with two CPU devices each, joined by ``jax.distributed`` (gloo)."""
 
 import csv
 import json
@@ -26,10 +27,10 @@ from hlps_jax import train
 from test_train import point_config
 
 out = {}
-for devices in ("1", "2"):
+for devices in ("1", "4"):
     fn = train.make_train(point_config(devices=devices, steps=2000, eval_every=1000))
     state, rows = fn(log=lambda *_: None)
-    if devices == "2":  # stop mid-interval, resume on the mesh: bit-identical to no stop
+    if devices == "4":  # stop mid-interval, resume on the mesh: bit-identical to no stop
         run = sys.argv[1] + "/run"
         fn(run_dir=run, steps=600, log=lambda *_: None)
         resumed, _ = fn(run_dir=run, log=lambda *_: None)
@@ -39,10 +40,16 @@ for devices in ("1", "2"):
     out[devices] = {
         "devices": sorted(d.id for d in state.seeds.rng.sharding.device_set),
         "step_devices": sorted(d.id for d in state.step.sharding.device_set),
+        # one env-state leaf [S, N, ...] and one parameter leaf: their shard shapes
+        "env_shard": list(jax.tree.leaves(state.seeds.env_state)[0].sharding.shard_shape(
+            jax.tree.leaves(state.seeds.env_state)[0].shape)),
+        "param_shard": list(jax.tree.leaves(state.seeds.agent)[0].sharding.shard_shape(
+            jax.tree.leaves(state.seeds.agent)[0].shape)),
+        "param_shape": list(jax.tree.leaves(state.seeds.agent)[0].shape),
         "rows": [{k: float(v) for k, v in r.items() if isinstance(v, (int, float))} for r in rows],
     }
 try:
-    train.make_train(point_config(devices="3", seeds=3))
+    train.make_train(point_config(devices="5", seeds=5))
 except ValueError as err:
     out["too_many"] = str(err)
 print("RESULT" + json.dumps(out))
@@ -68,7 +75,7 @@ def one_host(tmp_path_factory):
     proc = subprocess.run(
         [sys.executable, "-c", SCRIPT, str(tmp_path_factory.mktemp("devices"))],
         cwd=ROOT,
-        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"),
         capture_output=True,
         text=True,
         timeout=600,
@@ -78,13 +85,17 @@ def one_host(tmp_path_factory):
     return json.loads(line[len("RESULT") :])
 
 
-def test_seeds_sharded_over_two_devices_match_one_device_and_resume(one_host):
+def test_seeds_and_envs_sharded_over_four_devices_match_one_device_and_resume(one_host):
     out = one_host
-    assert out["1"]["devices"] == [0] and out["2"]["devices"] == [0, 1]
-    assert out["2"]["step_devices"] == [0, 1]  # the step counter is replicated
-    _close(out["1"]["rows"], out["2"]["rows"], rtol=1e-3)
-    assert "only 2 cpu device(s); allowed: 'all' or 1..2" in out["too_many"]
-    assert out["resume_identical"] and out["resumed_devices"] == [0, 1]
+    assert out["1"]["devices"] == [0] and out["4"]["devices"] == [0, 1, 2, 3]
+    assert out["4"]["step_devices"] == [0, 1, 2, 3]  # the step counter is replicated
+    env_shard = out["4"]["env_shard"]
+    assert env_shard[:2] == [1, 2], env_shard  # [S 2, N 4, ...] split 2 x 2: one seed, 2 envs
+    param = out["4"]["param_shape"]
+    assert out["4"]["param_shard"] == [1] + param[1:]  # split over seeds, whole per device
+    _close(out["1"]["rows"], out["4"]["rows"], rtol=1e-3)
+    assert "only 4 cpu device(s); allowed: 'all' or 1..4" in out["too_many"]
+    assert out["resume_identical"] and out["resumed_devices"] == [0, 1, 2, 3]
 
 
 def _two_processes(run_dir: Path, steps: int) -> list[str]:
@@ -101,6 +112,7 @@ def _two_processes(run_dir: Path, steps: int) -> list[str]:
             args,
             cwd=ROOT,
             env=_env(
+                XLA_FLAGS="--xla_force_host_platform_device_count=2",
                 JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
                 JAX_NUM_PROCESSES="2",
                 JAX_PROCESS_ID=str(i),
@@ -125,7 +137,7 @@ def test_two_processes_with_jax_distributed_match_one_device_and_resume(one_host
     with open(run / "metrics.csv") as f:
         rows = [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
     _close(one_host["1"]["rows"], rows, rtol=1e-3)  # one device, float tolerance
-    _close(one_host["2"]["rows"], rows, rtol=1e-6)  # the same mesh in one process
+    _close(one_host["4"]["rows"], rows, rtol=1e-6)  # the same 2 x 2 mesh in one process
     assert sorted(p.name for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == [
         "250",
         "500",
@@ -135,14 +147,13 @@ def test_two_processes_with_jax_distributed_match_one_device_and_resume(one_host
 def test_cli_refuses_bad_device_setups_before_writing(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "hlps_jax.train", "--task", "point", "--seeds", "3",
-         "--devices", "2", "--runs-dir", str(tmp_path)],
+         "--num-envs", "3", "--devices", "2", "--runs-dir", str(tmp_path)],
         cwd=ROOT, env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 2
-    assert "seeds 3 do not split over 2 devices; allowed: seeds a multiple of devices" in (
-        proc.stderr
-    )
+    assert "3 seeds x 3 envs do not split over 2 devices" in proc.stderr
+    assert "allowed: num_envs a multiple of 2, or devices dividing seeds" in proc.stderr
     assert not any(tmp_path.iterdir())  # nothing written
     env = {k: v for k, v in _env().items() if not k.startswith("JAX_COORDINATOR")}
     proc = subprocess.run(
