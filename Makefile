@@ -21,7 +21,7 @@ ARGS   ?=
 JAX_CACHE ?= $(CURDIR)/.cache/jax
 CACHE_ENV := $(if $(JAX_CACHE),JAX_COMPILATION_CACHE_DIR=$(JAX_CACHE))
 
-.PHONY: install test bench bench-gp bench-env bench-train bench-hlps bench-compile check-walls \
+.PHONY: install test bench bench-gp bench-env bench-train bench-devices bench-hlps bench-compile check-walls \
 	check-learning \
 	train eval paper figures lint clean
 
@@ -36,7 +36,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 tests
 
-bench: bench-gp bench-env bench-train bench-hlps bench-compile
+bench: bench-gp bench-env bench-train bench-devices bench-hlps bench-compile
 
 bench-gp: $(STAMP)
 	$(PY) -m experiments.bench_gp
@@ -46,6 +46,10 @@ bench-env: $(STAMP)
 
 bench-train: $(STAMP)
 	$(PY) -m experiments.bench_train
+
+# Throughput against the device count (issue #9); on the CPU two forced host devices.
+bench-devices: $(STAMP)
+	XLA_FLAGS=--xla_force_host_platform_device_count=2 $(PY) -m experiments.bench_devices
 
 bench-hlps: $(STAMP)
 	$(PY) -m experiments.bench_hlps

@@ -201,3 +201,16 @@ def test_compilation_cache_for_training_only_never_for_benchmarks():
         assert benchlib.environment()["flags"]["compilation_cache"] is False
     finally:
         jax.config.update("jax_enable_compilation_cache", before)
+
+
+def test_bench_devices_refuses_device_counts_it_cannot_run(capsys):
+    from experiments import bench_devices
+
+    with pytest.raises(SystemExit) as err:
+        bench_devices.main(["--devices", "1,4096"])
+    assert err.value.code == 2
+    message = capsys.readouterr().err
+    assert "--devices 4096:" in message and "device(s) here; allowed 1.." in message
+    with pytest.raises(SystemExit) as err:
+        bench_devices.main(["--devices", "1", "--seeds", "1", "--envs", "3", "--devices", "2,x"])
+    assert err.value.code == 2 and "allowed a comma list of integers" in capsys.readouterr().err
