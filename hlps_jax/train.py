@@ -148,18 +148,33 @@ class Programs:
         # Envs whose programs need XLA options on the CPU (the 7-DOF arms) say so.
         opts = getattr(self.env, "cpu_compiler_options", None)
         opts = opts if jax.default_backend() == "cpu" else None
+        self.mesh = self._mesh()
         self.init = jax.jit(self._init, compiler_options=opts)
-        self.interval = jax.jit(self._interval, donate_argnums=0, compiler_options=opts)
-        self.interval_full = jax.jit(self._interval_full, donate_argnums=0, compiler_options=opts)
+        # On a mesh the interval programs take and return the state in exactly its
+        # shardings, so every interval's output is the next one's input (XLA left some
+        # zero-size leaves of the mjx.Data replicated otherwise, and the second interval's
+        # call failed on them).
+        partial_kw, full_kw = {}, {}
+        if self.mesh is not None:
+            state = self.shardings(jax.eval_shape(self._init, jax.random.PRNGKey(0)))
+            whole = NamedSharding(self.mesh, PartitionSpec())
+            out = {"out_shardings": (state, whole)}
+            partial_kw = {"in_shardings": (state, whole), **out}
+            full_kw = {"in_shardings": (state,), **out}
+        self.interval = jax.jit(
+            self._interval, donate_argnums=0, compiler_options=opts, **partial_kw
+        )
+        self.interval_full = jax.jit(
+            self._interval_full, donate_argnums=0, compiler_options=opts, **full_kw
+        )
         self.evaluate = jax.jit(self._evaluate, compiler_options=opts)
         self._full = self._partial = self._evaluate_compiled = None
-        self.mesh = self._mesh()
 
     # --- devices ------------------------------------------------------------------------
     def _mesh(self) -> Mesh | None:
-        """A 1-D ``("seeds",)`` mesh over the configured devices (every process's, after
-        ``jax.distributed.initialize``), or ``None`` for one device (then the programs are
-        exactly the single-device ones)."""
+        """A 2-D ``("seeds", "envs")`` mesh (:func:`mesh_shape`) over the configured
+        devices (every process's, after ``jax.distributed.initialize``), or ``None`` for one
+        device (then the programs are exactly the single-device ones)."""
         available = jax.devices()  # every process's devices (= local ones on one host)
         wanted = self.config.devices
         count = len(available) if wanted == "all" else int(wanted)
