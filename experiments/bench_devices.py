@@ -20,7 +20,6 @@ import argparse
 import time
 
 import jax
-import numpy as np
 
 from experiments import benchlib
 from experiments.bench_train import _config
@@ -39,15 +38,7 @@ def measure(task: str, agent: str, n: int, batch: int, updates: int, seeds: int,
     state = programs.place(programs.init(jax.random.PRNGKey(0)))
     interval, _ = programs.compiled(state, evaluation=False)
     compile_s = time.perf_counter() - t0
-    with benchlib.device_lock():
-        state, _ = interval(state, steps)  # warm-up interval, same program
-        jax.block_until_ready(state)
-        t0 = time.perf_counter()
-        state, sums = interval(state, steps)
-        jax.block_until_ready(sums)
-        dt = time.perf_counter() - t0
-    losses = np.asarray(jax.device_get(sums["critic_loss"]))
-    assert np.all(np.isfinite(losses)), "non-finite loss in the benchmark"
+    state, _, dt = benchlib.time_interval(interval, state, steps)
     return {
         "devices": devices,
         "mesh": "x".join(map(str, mesh_shape(seeds, n, devices))),

@@ -19,7 +19,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from experiments import benchlib
 
@@ -57,14 +56,7 @@ def measure_ours(env, task, n, batch, updates, seeds, steps, actor_against="upda
     state = programs.init(jax.random.PRNGKey(0))
     interval, _ = programs.compiled(state)
     compile_s = time.perf_counter() - t0
-    with benchlib.device_lock():
-        state, _ = interval(state, steps)  # warm-up interval, same program
-        jax.block_until_ready(state)
-        t0 = time.perf_counter()
-        state, sums = interval(state, steps)
-        jax.block_until_ready(sums)
-        dt = time.perf_counter() - t0
-    assert np.all(np.isfinite(sums["critic_loss"])), "non-finite loss in the benchmark"
+    state, _, dt = benchlib.time_interval(interval, state, steps)
     return {"sps": steps * n * seeds / dt, "compile_s": compile_s, "timed_s": dt}
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 RESULTS_DIR = Path(__file__).resolve().parent.parent / "results" / "bench"
 
@@ -104,6 +105,22 @@ def time_call(compiled: Callable, *args, repeats: int = 5, compile_s: float = 0.
         "repeats": repeats,
         "output": output,
     }
+
+
+def time_interval(interval: Callable, state, steps: int):
+    """``(state, sums, seconds)``: one timed call of a compiled trainer interval program
+    (``Programs.compiled``'s ``run_interval``) of ``steps`` training steps, after a warm-up
+    call of the same program; ``ValueError`` if a critic loss came back non-finite."""
+    with device_lock():
+        state, _ = interval(state, steps)
+        jax.block_until_ready(state)
+        start = time.perf_counter()
+        state, sums = interval(state, steps)
+        jax.block_until_ready(sums)
+        seconds = time.perf_counter() - start
+    if not np.all(np.isfinite(np.asarray(jax.device_get(sums["critic_loss"])))):
+        raise ValueError("non-finite critic loss in the benchmark")
+    return state, sums, seconds
 
 
 def time_compiled(fn: Callable, *args, repeats: int = 5) -> dict:
