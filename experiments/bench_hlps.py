@@ -75,17 +75,11 @@ def time_trainer(p: dict, steps: int) -> dict:
     from hlps_jax.config import HIERARCHICAL
 
     cfg, interval, state = p["cfg"], p["interval"], p.pop("state")  # donated below
-    with benchlib.device_lock():
-        warm = max(steps, cfg.hlps.triplet_window + 2)
-        for _ in range(-(-warm // steps)):
-            state, _ = interval(state, steps)
-        jax.block_until_ready(state)
-        t0 = time.perf_counter()
-        state, sums = interval(state, steps)
-        jax.block_until_ready(sums)
-        dt = time.perf_counter() - t0
+    warm = max(steps, cfg.hlps.triplet_window + 2)
     key = "low_critic_loss" if p["agent"] in HIERARCHICAL else "critic_loss"
-    assert np.all(np.isfinite(sums[key])), "non-finite loss in the benchmark"
+    state, sums, dt = benchlib.time_interval(
+        interval, state, steps, warmup_calls=-(-warm // steps), loss_key=key
+    )
     assert np.all(sums["updates"] == steps * cfg.updates_per_step), "not all steps updated"
     return {
         "sps": steps * cfg.num_envs * cfg.seeds / dt,

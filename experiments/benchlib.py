@@ -107,19 +107,23 @@ def time_call(compiled: Callable, *args, repeats: int = 5, compile_s: float = 0.
     }
 
 
-def time_interval(interval: Callable, state, steps: int):
+def time_interval(
+    interval: Callable, state, steps: int, warmup_calls: int = 1, loss_key: str = "critic_loss"
+):
     """``(state, sums, seconds)``: one timed call of a compiled trainer interval program
-    (``Programs.compiled``'s ``run_interval``) of ``steps`` training steps, after a warm-up
-    call of the same program; ``ValueError`` if a critic loss came back non-finite."""
+    (``Programs.compiled``'s ``run_interval``) of ``steps`` training steps, after
+    ``warmup_calls`` calls of the same program; ``ValueError`` if ``sums[loss_key]`` came
+    back non-finite."""
     with device_lock():
-        state, _ = interval(state, steps)
+        for _ in range(warmup_calls):
+            state, _ = interval(state, steps)
         jax.block_until_ready(state)
         start = time.perf_counter()
         state, sums = interval(state, steps)
         jax.block_until_ready(sums)
         seconds = time.perf_counter() - start
-    if not np.all(np.isfinite(np.asarray(jax.device_get(sums["critic_loss"])))):
-        raise ValueError("non-finite critic loss in the benchmark")
+    if not np.all(np.isfinite(np.asarray(jax.device_get(sums[loss_key])))):
+        raise ValueError(f"non-finite {loss_key} in the benchmark")
     return state, sums, seconds
 
 
