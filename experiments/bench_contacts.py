@@ -145,6 +145,10 @@ def main(argv=None) -> None:
             parser.error(f"--variants: {e}")
     if args.envs < 1 or args.repeats < 1:
         parser.error("--envs and --repeats must be >= 1")
+    try:
+        benchlib.compile_threads(args.compile_threads, 1)
+    except ValueError as e:
+        parser.error(str(e))
     rows = []
 
     def record():

@@ -444,28 +444,26 @@ class Programs:
         return body, acc0
 
     def _constrain(self, state: TrainState) -> TrainState:
-        """On a mesh, pin ``state`` to :meth:`shardings` (so the loop carry and the result
-        keep the layout the next call is compiled for); a no-op on one device."""
+        """On a mesh, pin the loop carry ``state`` to :meth:`shardings` (the programs'
+        in/out shardings fix their ends, this keeps the layout in between); a no-op on one
+        device."""
         if self.mesh is None:
             return state
         return jax.lax.with_sharding_constraint(state, self.shardings(state))
 
     def _interval(self, state: TrainState, n_steps: jax.Array):
-        state = self._constrain(state)
         body, acc0 = self._interval_body(state)
-        state, acc = jax.lax.fori_loop(0, n_steps, lambda _, c: self._carry(body(c)), (state, acc0))
-        return self._constrain(state), acc
+        return jax.lax.fori_loop(0, n_steps, lambda _, c: self._carry(body(c)), (state, acc0))
 
     def _interval_full(self, state: TrainState):
-        state = self._constrain(state)
         body, acc0 = self._interval_body(state)
-        (state, acc), _ = jax.lax.scan(
+        carry, _ = jax.lax.scan(
             lambda c, _: (self._carry(body(c)), None),
             (state, acc0),
             None,
             length=self.config.interval_steps,
         )
-        return self._constrain(state), acc
+        return carry
 
     def _carry(self, carry):
         state, acc = carry

@@ -212,5 +212,5 @@ def test_bench_devices_refuses_device_counts_it_cannot_run(capsys):
     message = capsys.readouterr().err
     assert "--devices 4096:" in message and "device(s) here; allowed 1.." in message
     with pytest.raises(SystemExit) as err:
-        bench_devices.main(["--devices", "1", "--seeds", "1", "--envs", "3", "--devices", "2,x"])
+        bench_devices.main(["--devices", "2,x"])
     assert err.value.code == 2 and "allowed a comma list of integers" in capsys.readouterr().err
