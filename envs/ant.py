@@ -12,7 +12,16 @@ from __future__ import annotations
 import dataclasses
 
 from envs.base import check_precision
-from envs.maze import BIT_BLOCK, BIT_FLOOR, BIT_PLATFORM, BIT_WALL, Maze, blocks_xml, world_xml
+from envs.maze import (
+    BIT_BLOCK,
+    BIT_FLOOR,
+    BIT_PLATFORM,
+    BIT_WALL,
+    BLOCK_CONTACTS,
+    Maze,
+    blocks_xml,
+    world_xml,
+)
 
 TORQUE_LIMIT = 16.0
 TORSO_Z = 0.75
@@ -42,12 +51,17 @@ class Physics:
     wall_contacts: str = "torso_feet"  # which ant geoms collide with walls, platforms, blocks
     max_geom_pairs: int = -1  # MJX broad-phase cap per collision type (-1: off)
     max_contact_points: int = 24  # MJX cap on contacts kept per condim, deepest first (-1: off)
+    # How a movable block meets walls, platforms and the floor: "point" (its centre against
+    # the geoms inflated by its half-size; exact for a block that only slides) or "box"
+    block_contacts: str = "point"
     # Matmul precision of the physics, whatever the global default (envs.base.physics_frames)
     matmul_precision: str = "highest"
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"integrator {self.integrator!r}: allowed {sorted(INTEGRATORS)}")
+        if self.block_contacts not in BLOCK_CONTACTS:
+            raise ValueError(f"block_contacts {self.block_contacts!r}: allowed {BLOCK_CONTACTS}")
         if self.wall_contacts not in WALL_CONTACTS:
             raise ValueError(f"wall_contacts {self.wall_contacts!r}: allowed {WALL_CONTACTS}")
         if not self.timestep > 0:
@@ -143,7 +157,7 @@ def model_xml(maze: Maze, physics: Physics) -> str:
 <light pos="0 0 30" dir="0 0 -1" directional="true"/>
 {world_xml(maze)}
 {ant_xml(z0, physics.wall_contacts)}
-{blocks_xml(maze)}
+{blocks_xml(maze, physics.block_contacts)}
 </worldbody>
 <actuator>{motors}</actuator>
 </mujoco>

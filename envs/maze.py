@@ -24,8 +24,12 @@ import numpy as np
 WALL, FREE, CHASM = 1, 0, -1
 MAZE_HEIGHT = 0.5  # walls are MAZE_HEIGHT·S high (rllab)
 
-# Collision bits: contype/conaffinity masks.
-BIT_FLOOR, BIT_WALL, BIT_BLOCK, BIT_PLATFORM = 1, 2, 4, 8
+# Collision bits: contype/conaffinity masks. BIT_BLOCK_CORE: a block's centre point and the
+# static geoms it touches in the "point" representation of block contacts (blocks_xml).
+BIT_FLOOR, BIT_WALL, BIT_BLOCK, BIT_PLATFORM, BIT_BLOCK_CORE = 1, 2, 4, 8, 16
+BLOCK_CONTACTS = ("point", "box")
+BLOCK_CORE_RADIUS = 0.01  # rounds the corners of the Minkowski-inflated geoms by this much
+BLOCK_CORE_POINTS = 4  # coincident centre points: MJX's face-on-face box contact has four
 
 U_MAZE = [
     [1, 1, 1, 1, 1],
@@ -208,6 +212,43 @@ def rect_box(maze: Maze, rect, z_low: float, z_high: float) -> tuple[np.ndarray,
     return center, half
 
 
+def collision_walls(maze: Maze) -> tuple[list, list]:
+    """The colliding walls: ``(border, boxes)``. With a complete border its inner faces are
+    four planes ``(name, point, inward normal)``; every other wall cell is covered by fused
+    boxes ``(centre [3], half-size [3])``."""
+    s, h0 = maze.scaling, maze.height_offset
+    wall_top = h0 + MAZE_HEIGHT * s
+    interior, border = maze.walls.copy(), []
+    if maze.border_is_complete():
+        interior[0, :] = interior[-1, :] = interior[:, 0] = interior[:, -1] = False
+        low, high = maze.goal_box  # the interior faces of the border walls
+        mid = (low + high) / 2
+        zc = (h0 + wall_top) / 2
+        border = [
+            ("west", np.r_[low[0], mid[1], zc], np.r_[1.0, 0, 0]),
+            ("east", np.r_[high[0], mid[1], zc], np.r_[-1.0, 0, 0]),
+            ("south", np.r_[mid[0], low[1], zc], np.r_[0, 1.0, 0]),
+            ("north", np.r_[mid[0], high[1], zc], np.r_[0, -1.0, 0]),
+        ]
+    boxes = [rect_box(maze, rect, h0, wall_top) for rect in fuse_rectangles(interior)]
+    return border, boxes
+
+
+def border_size(maze: Maze) -> float:
+    low, high = maze.goal_box
+    return float(max(high - low))
+
+
+def platform_boxes(maze: Maze) -> list:
+    """Elevated mazes: fused boxes ``(centre, half-size)`` under every non-chasm interior
+    cell, from the floor to the platform height; else ``[]``."""
+    if not maze.elevated:
+        return []
+    support = ~maze.chasms
+    support[0, :] = support[-1, :] = support[:, 0] = support[:, -1] = False
+    return [rect_box(maze, r, 0.0, maze.height_offset) for r in fuse_rectangles(support)]
+
+
 def world_xml(maze: Maze) -> str:
     """MJCF ``<worldbody>`` children for the maze: floor, walls, platforms (static geoms)."""
     s, h0 = maze.scaling, maze.height_offset
@@ -229,36 +270,21 @@ def world_xml(maze: Maze) -> str:
             'contype="0" conaffinity="0" rgba="0.4 0.4 0.4 1" group="1"/>'
         )
     # Colliding walls.
-    interior = walls.copy()
-    if maze.border_is_complete():
-        interior[0, :] = interior[-1, :] = interior[:, 0] = interior[:, -1] = False
-        low, high = maze.goal_box  # the interior faces of the border walls
-        mid = (low + high) / 2
-        zc = (h0 + wall_top) / 2
-        planes = [  # (name, position, z-axis = inward normal)
-            ("west", (low[0], mid[1], zc), (1, 0, 0)),
-            ("east", (high[0], mid[1], zc), (-1, 0, 0)),
-            ("south", (mid[0], low[1], zc), (0, 1, 0)),
-            ("north", (mid[0], high[1], zc), (0, -1, 0)),
-        ]
-        for name, pos, normal in planes:
-            lines.append(
-                f'<geom name="border_{name}" type="plane" pos="{_fmt(pos)}" zaxis="{_fmt(normal)}" '
-                f'size="{_fmt(max(high - low))} {_fmt(wall_top)} 0.1" contype="0" '
-                f'conaffinity="{BIT_WALL}" rgba="0 0 0 0"/>'
-            )
-    for k, rect in enumerate(fuse_rectangles(interior)):
-        c, hs = rect_box(maze, rect, h0, wall_top)
+    border, boxes = collision_walls(maze)
+    for name, pos, normal in border:
+        lines.append(
+            f'<geom name="border_{name}" type="plane" pos="{_fmt(pos)}" zaxis="{_fmt(normal)}" '
+            f'size="{_fmt(border_size(maze))} {_fmt(wall_top)} 0.1" contype="0" '
+            f'conaffinity="{BIT_WALL}" rgba="0 0 0 0"/>'
+        )
+    for k, (c, hs) in enumerate(boxes):
         lines.append(
             f'<geom name="wall_{k}" type="box" pos="{_fmt(c)}" size="{_fmt(hs)}" contype="0" '
             f'conaffinity="{BIT_WALL}" rgba="0 0 0 0"/>'
         )
     if maze.elevated:
         # Platforms under every non-chasm interior cell; the ant stands on them.
-        support = ~maze.chasms
-        support[0, :] = support[-1, :] = support[:, 0] = support[:, -1] = False
-        for k, rect in enumerate(fuse_rectangles(support)):
-            c, hs = rect_box(maze, rect, 0.0, h0)
+        for k, (c, hs) in enumerate(platform_boxes(maze)):
             lines.append(
                 f'<geom name="platform_{k}" type="box" pos="{_fmt(c)}" size="{_fmt(hs)}" '
                 f'contype="0" conaffinity="{BIT_PLATFORM}" rgba="0.6 0.6 0.7 1"/>'
@@ -274,9 +300,29 @@ def world_xml(maze: Maze) -> str:
     return "\n".join(lines)
 
 
-def blocks_xml(maze: Maze) -> str:
-    """MJCF bodies for the movable blocks (slide joints along their axes)."""
+def blocks_xml(maze: Maze, contacts: str = "point") -> str:
+    """MJCF bodies for the movable blocks (slide joints along their axes), and in the
+    ``"point"`` representation of their contacts the static geoms that carry them.
+
+    A block only translates (slide joints, no rotation), and every geom it meets is a plane
+    or an axis-aligned box. Its contact with a box of half-size ``w`` is then the contact of
+    its centre point with the box inflated by the block's half-size ``h`` (the Minkowski sum
+    of two axis-aligned boxes is the box of half-size ``w + h``): same distance, same normal,
+    and, with no rotation, the same generalised force wherever on the face it acts. So in
+    ``"point"`` a sphere of radius ``BLOCK_CORE_RADIUS`` at the block's centre touches the
+    walls and platforms inflated by ``h − r`` and the floor and border planes moved by
+    ``h − r``: sphere–box and sphere–plane pairs, one contact each, instead of MJX's
+    box–box (separating axes and face clipping, 8 contacts) and plane–box (4) routines. The
+    corners are rounded by ``r``; the ant still touches the block's real box. ``"box"`` is
+    the direct model (the block's box collides with everything). One block at most in
+    ``"point"`` (blocks would not touch each other).
+    """
+    if contacts not in BLOCK_CONTACTS:
+        raise ValueError(f"block_contacts {contacts!r}: allowed {BLOCK_CONTACTS}")
+    if contacts == "point" and len(maze.blocks) > 1:
+        raise ValueError('block_contacts="point" supports one movable block; use "box"')
     s, h0 = maze.scaling, maze.height_offset
+    r = BLOCK_CORE_RADIUS
     out = []
     for k, b in enumerate(maze.blocks):
         center = maze.cell_center(*b.cell)
@@ -295,12 +341,54 @@ def blocks_xml(maze: Maze) -> str:
                 f'<joint name="block{k}_{axis}" type="slide" axis="{vec}" armature="0" '
                 f'damping="0" margin="0.01" {limit}/>'
             )
-        # Blocks touch the floor/platforms and the walls; the ant touches them.
-        contype = BIT_FLOOR | BIT_PLATFORM | (BIT_WALL if "z" not in b.axes else 0)
+        # Blocks touch the floor/platforms and, sliding in the plane, the walls; the ant
+        # touches them.
+        touches_walls = "z" not in b.axes
+        contype = BIT_FLOOR | BIT_PLATFORM | (BIT_WALL if touches_walls else 0)
+        core = ""
+        if contacts == "point":
+            contype = 0
+            core = "".join(
+                f'<geom name="block{k}_core_{i}" type="sphere" size="{r:.6g}" mass="0" '
+                f'contype="{BIT_BLOCK_CORE}" conaffinity="0" rgba="0 0 0 0"/>'
+                for i in range(BLOCK_CORE_POINTS)
+            )
         out.append(
             f'<body name="block{k}" pos="{_fmt(pos)}">'
             + "".join(joints)
             + f'<geom name="block{k}_geom" type="box" size="{_fmt(half)}" mass="{b.mass:.6g}" '
-            f'contype="{contype}" conaffinity="{BIT_BLOCK}" rgba="0.9 0.5 0.1 1"/></body>'
+            f'contype="{contype}" conaffinity="{BIT_BLOCK}" rgba="0.9 0.5 0.1 1"/>'
+            + core
+            + "</body>"
         )
+        if contacts == "point":
+            out += _core_contact_geoms(maze, half - r, touches_walls)
     return "\n".join(out)
+
+
+def _core_contact_geoms(maze: Maze, grow: np.ndarray, touches_walls: bool) -> list[str]:
+    """Static geoms that only a block's centre point touches: the floor raised, the border
+    planes moved inward, and the wall and platform boxes inflated, each by ``grow`` (the
+    block's half-size less the point's radius) along the geom's normal(s)."""
+    hidden = f'contype="0" conaffinity="{BIT_BLOCK_CORE}" rgba="0 0 0 0" group="3"'
+    lines = [
+        f'<geom name="block_core_floor" type="plane" pos="0 0 {grow[2]:.6g}" size="40 40 40" '
+        f"{hidden}/>"
+    ]
+    boxes = [("platform", c, hs) for c, hs in platform_boxes(maze)]
+    if touches_walls:
+        border, walls = collision_walls(maze)
+        size = border_size(maze)
+        for name, pos, normal in border:
+            lines.append(
+                f'<geom name="block_core_border_{name}" type="plane" '
+                f'pos="{_fmt(pos + grow * normal)}" zaxis="{_fmt(normal)}" '
+                f'size="{size:.6g} {size:.6g} 0.1" {hidden}/>'
+            )
+        boxes += [("wall", c, hs) for c, hs in walls]
+    for k, (kind, c, hs) in enumerate(boxes):
+        lines.append(
+            f'<geom name="block_core_{kind}_{k}" type="box" pos="{_fmt(c)}" '
+            f'size="{_fmt(hs + grow)}" {hidden}/>'
+        )
+    return lines

@@ -5,7 +5,11 @@ drop contacts that matter (the block would pass through walls), they only price 
 
 Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 
-- ``full``: the task as built.
+- ``full``: the task as built (the block's contacts in the default ``"point"``
+  representation: its centre against inflated walls and platforms, ``envs.maze.blocks_xml``).
+- ``block_box`` (a physics option): ``block_contacts="box"``, the block's own box against
+  walls, platforms and floor (box–box and plane–box pairs); the ``no_block_*`` diagnostics
+  below price groups of this model's pairs.
 - ``no_block_border``: the movable block stops touching the border planes (the ant still does).
 - ``no_block_floor``: the block stops touching the floor.
 - ``no_block_walls``: the block stops touching the wall boxes and border planes (box–box).
@@ -38,6 +42,7 @@ from experiments import benchlib
 
 VARIANTS = (
     "full",
+    "block_box",
     "no_block_border",
     "no_block_floor",
     "no_block_walls",
@@ -45,18 +50,21 @@ VARIANTS = (
     "no_ant_walls",
 )
 OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
-BIT_BORDER = 16  # a fresh bit for the border planes in the variants that split them off
-BIT_BLOCK_WALL = 32  # a fresh bit: wall boxes that only the block touches (no_ant_walls)
+BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split them off
+BIT_BLOCK_WALL = 64  # a fresh bit: wall boxes that only the block touches (no_ant_walls)
+BOX_DIAGNOSTICS = ("no_block_border", "no_block_floor", "no_block_walls", "no_block")
 
 
 def variant_options(variant: str) -> dict:
-    """``envs.make`` physics options of a ``pairs<K>``/``points<K>`` variant, else ``{}``;
-    a ValueError names the allowed variants."""
+    """``envs.make`` physics options of a variant (``pairs<K>``, ``points<K>``, ``block_box``
+    and the box model's diagnostics), else ``{}``; a ValueError names the allowed variants."""
     for prefix, option in OPTION_VARIANTS.items():
         if variant.startswith(prefix) and variant[len(prefix) :].isdigit():
             k = int(variant[len(prefix) :])
             if k >= 1:
                 return {option: k}
+    if variant == "block_box" or variant in BOX_DIAGNOSTICS:
+        return {"block_contacts": "box"}
     if variant in VARIANTS:
         return {}
     raise ValueError(
@@ -67,8 +75,9 @@ def variant_options(variant: str) -> dict:
 
 def variant_model(mj_model: mujoco.MjModel, variant: str) -> mujoco.MjModel:
     """A copy of ``mj_model`` with the ``variant``'s block pairs switched off."""
-    if variant_options(variant):
-        return copy.deepcopy(mj_model)  # the option is in the env's model already
+    variant_options(variant)  # a ValueError for an unknown variant
+    if variant not in BOX_DIAGNOSTICS and variant != "no_ant_walls":
+        return copy.deepcopy(mj_model)  # as built, or an option already in the env's model
     m = copy.deepcopy(mj_model)
     names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or "" for i in range(m.ngeom)]
     blocks = [i for i, n in enumerate(names) if n.startswith("block") and n.endswith("_geom")]
@@ -82,8 +91,9 @@ def variant_model(mj_model: mujoco.MjModel, variant: str) -> mujoco.MjModel:
         for i, n in enumerate(names):
             if n.startswith("wall_") and not n.startswith("wall_visual"):
                 m.geom_conaffinity[i] = BIT_BLOCK_WALL
-        for i in blocks:
-            m.geom_contype[i] |= BIT_BLOCK_WALL
+        for i in blocks:  # the block's box, where it touches walls ("box" model)
+            if m.geom_contype[i] & BIT_WALL:
+                m.geom_contype[i] |= BIT_BLOCK_WALL
     for i in blocks:
         if variant == "no_block_floor":
             m.geom_contype[i] &= ~BIT_FLOOR

@@ -9,6 +9,7 @@ the ratio to the plain ant at the same N.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
@@ -34,7 +35,8 @@ def rollout_fn(env, steps: int):
     return wrapped, run
 
 
-def measure(env, n: int, steps: int, repeats: int, env_compiler_options: bool = True) -> dict:
+def prepare(env, n: int, steps: int, env_compiler_options: bool = True) -> dict:
+    """The reset states and the compiled rollout of ``n`` envs (see :func:`rollout_fn`)."""
     wrapped, run = rollout_fn(env, steps)
     # The 7-DOF arms need XLA options on the CPU (envs/arm7dof.py); --xla-default leaves
     # them out, to measure what they buy.
@@ -44,18 +46,35 @@ def measure(env, n: int, steps: int, repeats: int, env_compiler_options: bool = 
     state = reset(jax.random.split(jax.random.PRNGKey(0), n))
     start = time.perf_counter()
     compiled = jax.jit(run, compiler_options=opts).lower(state, jax.random.PRNGKey(1)).compile()
-    compile_s = time.perf_counter() - start
-    state, _ = compiled(state, jax.random.PRNGKey(1))
-    jax.block_until_ready(state)
-    times = []
-    for r in range(repeats):
-        start = time.perf_counter()
-        state, _ = compiled(state, jax.random.PRNGKey(2 + r))
+    return {"n": n, "state": state, "compiled": compiled, "compile_s": time.perf_counter() - start}
+
+
+def time_prepared(p: dict, repeats: int) -> dict:
+    """Best-of-``repeats`` env steps/s of a :func:`prepare`d rollout (after one warm-up)."""
+    compiled, state = p["compiled"], p.pop("state")
+    steps = None
+    with benchlib.device_lock():
+        state, success = compiled(state, jax.random.PRNGKey(1))
         jax.block_until_ready(state)
-        times.append(time.perf_counter() - start)
+        steps = success.shape[0]
+        times = []
+        for r in range(repeats):
+            start = time.perf_counter()
+            state, _ = compiled(state, jax.random.PRNGKey(2 + r))
+            jax.block_until_ready(state)
+            times.append(time.perf_counter() - start)
     best = min(times)
     nan = bool(jnp.isnan(state.obs).any())
-    return {"compile_s": compile_s, "best_s": best, "steps_per_s": n * steps / best, "nan": nan}
+    return {
+        "compile_s": p["compile_s"],
+        "best_s": best,
+        "steps_per_s": p["n"] * steps / best,
+        "nan": nan,
+    }
+
+
+def measure(env, n: int, steps: int, repeats: int, env_compiler_options: bool = True) -> dict:
+    return time_prepared(prepare(env, n, steps, env_compiler_options), repeats)
 
 
 def main(argv=None) -> None:
@@ -68,6 +87,12 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=20, help="control steps per timed program")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--option", action="append", default=[], help="env option k=v (repeatable)")
+    parser.add_argument(
+        "--compile-threads",
+        default="auto",
+        help="compile every (task, N) program in this many threads before timing them one by "
+        "one ('auto': one per program on accelerators, 1 on the CPU)",
+    )
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
     parser.add_argument(
@@ -102,14 +127,32 @@ def main(argv=None) -> None:
     except (ValueError, TypeError) as err:
         parser.error(f"--option: {err}")
 
-    rows = []
+    try:
+        threads = benchlib.compile_threads(args.compile_threads, len(ns) * (len(tasks) + 1))
+    except ValueError as err:
+        parser.error(str(err))
+    record = {"benchmark": "env", "config": vars(args), "options": options, "results": []}
+
+    def write(partial: bool):
+        record.update(environment=benchlib.environment(), partial=partial)
+        return benchlib.write_json("env", record, args.out, args.tag)
+
+    # Every program first (side by side on accelerators), then each timed alone; the JSON is
+    # rewritten after every row, so a time-out keeps what was measured.
+    jobs = {
+        (t, n): functools.partial(
+            prepare, envs.make(t, **options), n, args.steps, t == "ant" or not args.xla_default
+        )
+        for n in ns
+        for t in ["ant", *tasks]
+    }
+    ready = benchlib.compile_all(jobs, threads)
+    rows = record["results"]
     for n in ns:
-        ceiling = measure(envs.make("ant", **options), n, args.steps, args.repeats)
+        ceiling = time_prepared(ready[("ant", n)], args.repeats)
         rows.append({"task": "ant (ceiling)", "n": n, **ceiling, "ratio": 1.0})
         for t in tasks:
-            res = measure(
-                envs.make(t, **options), n, args.steps, args.repeats, not args.xla_default
-            )
+            res = time_prepared(ready[(t, n)], args.repeats)
             rows.append(
                 {"task": t, "n": n, **res, "ratio": res["steps_per_s"] / ceiling["steps_per_s"]}
             )
@@ -117,6 +160,7 @@ def main(argv=None) -> None:
                 f"  {t:14s} N={n:5d} {res['steps_per_s']:10.0f} steps/s  x{rows[-1]['ratio']:.2f}",
                 flush=True,
             )
+            write(partial=True)
 
     env = benchlib.environment()
     print(
@@ -133,14 +177,7 @@ def main(argv=None) -> None:
             ("nan", "NaN", ""),
         ],
     )
-    record = {
-        "benchmark": "env",
-        "environment": env,
-        "config": vars(args),
-        "options": options,
-        "results": rows,
-    }
-    print(f"wrote {benchlib.write_json('env', record, args.out, args.tag)}")
+    print(f"wrote {write(partial=False)}")
 
 
 if __name__ == "__main__":

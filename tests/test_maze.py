@@ -101,3 +101,73 @@ def test_bad_layouts_and_physics_are_rejected():
         ant.Physics(wall_contacts="legs")
     with pytest.raises(ValueError, match="frame_skip must be >= 1"):
         ant.Physics(frame_skip=0)
+
+
+def _scripted_block_push(task, block_contacts, force, frames=800):
+    """Block slide coordinates ``[frames, 2]`` in MuJoCo's C engine under an external force
+    ``force(t) -> (fx, fy, fz)`` on the block (the ant idle at its start)."""
+    m = envs.make(task, block_contacts=block_contacts).mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    body = m.body("block0").id
+    axes = "xy" if task == "antpush" else "yz"
+    adr = [m.jnt_qposadr[m.joint(f"block0_{a}").id] for a in axes]
+    out = []
+    for t in range(frames):
+        d.xfrc_applied[body, :3] = force(t)
+        mujoco.mj_step(m, d)
+        out.append(d.qpos[adr].copy())
+    return np.array(out)
+
+
+BLOCK_PUSHES = {
+    # Push: the block leaves its cell's corner junction along -x, then -y, then back up.
+    "antpush": lambda t: (-0.5, 0, 0) if t < 200 else ((0, -0.5, 0) if t < 400 else (0.3, 0.5, 0)),
+    # Fall: pushed along +y over the chasm to its slide limit (4 m). (In the C engine the
+    # block stays hung at the chasm's edges, box and point alike; in MJX it drops:
+    # test_maze_env.test_fall_block_drops_into_the_chasm_when_pushed.)
+    "antfall": lambda t: (0, 1.0 if t < 300 else 0, 0),
+}
+
+
+@pytest.mark.parametrize("task", list(BLOCK_PUSHES))
+def test_point_block_contacts_move_the_block_as_its_box_does(task):
+    """The default block_contacts="point" (centre points against Minkowski-inflated walls,
+    platforms and planes) against the block's own box, both in the C engine: same block
+    path within 6 mm (Push) / 2.5 cm (Fall, over a 4 m slide that overshoots the slide limit
+    and bounces back); the corners of the inflated geoms are rounded by BLOCK_CORE_RADIUS."""
+    box = _scripted_block_push(task, "box", BLOCK_PUSHES[task])
+    point = _scripted_block_push(task, "point", BLOCK_PUSHES[task])
+    moved = np.abs(box - box[0]).max(0)
+    assert moved.max() > (0.4 if task == "antpush" else 3.5)  # the block really travelled
+    np.testing.assert_allclose(point, box, atol=6e-3 if task == "antpush" else 2.5e-2)
+    assert np.abs(point - box).max() > 0  # two models, not the same one twice
+
+
+def test_point_block_contacts_replace_box_pairs_with_sphere_pairs():
+    """In "point" the block's box touches only the ant; four coincident centre spheres carry
+    its wall, platform and floor contacts (MJX's face-on-face box contact has four points, and
+    with no z motion (Push) the floor friction scales with the number of contacts)."""
+    for task in ("antpush", "antfall"):
+        m = envs.make(task).mj_model
+        box = m.geom("block0_geom")
+        assert box.contype[0] == 0 and box.conaffinity[0] == maze.BIT_BLOCK
+        cores = [m.geom(f"block0_core_{i}") for i in range(maze.BLOCK_CORE_POINTS)]
+        assert all(c.type[0] == mujoco.mjtGeom.mjGEOM_SPHERE for c in cores)
+        names = [m.geom(i).name for i in range(m.ngeom) if m.geom_conaffinity[i] & maze.BIT_BLOCK_CORE]
+        assert "block_core_floor" in names
+        half = box.size - maze.BLOCK_CORE_RADIUS
+        if task == "antpush":
+            assert {n for n in names if "border" in n} == {
+                f"block_core_border_{s}" for s in ("west", "east", "south", "north")
+            }
+            wall = m.geom("wall_0")
+            np.testing.assert_allclose(m.geom("block_core_wall_0").size, wall.size + half)
+            np.testing.assert_allclose(m.geom("block_core_floor").pos[2], half[2])
+        else:
+            assert not any("wall" in n or "border" in n for n in names)  # Fall: no wall pairs
+            np.testing.assert_allclose(
+                m.geom("block_core_platform_0").size, m.geom("platform_0").size + half
+            )
+    with pytest.raises(ValueError, match=r"block_contacts 'mesh': allowed \('point', 'box'\)"):
+        envs.make("antpush", block_contacts="mesh")
