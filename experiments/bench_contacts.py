@@ -14,6 +14,8 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 - ``no_block_floor``: the block stops touching the floor.
 - ``no_block_walls``: the block stops touching the wall boxes and border planes (box–box).
 - ``no_block``: the block touches nothing (its pairs with the ant too).
+- ``soft_solimp``: every geom's solimp set to the mazes' without blocks (.8, .8, .01)
+  instead of (.995, .995, .01): prices the stiffer contacts' solver iterations.
 - ``no_ant_walls``: the ant's spheres (torso, foot tips) stop touching the wall boxes
   (sphere–box pairs; the border planes, the block and the floor stay).
 - ``pairs<K>`` (a physics option, not a diagnostic): MJX's broad phase keeps the ``K``
@@ -48,6 +50,7 @@ VARIANTS = (
     "no_block_walls",
     "no_block",
     "no_ant_walls",
+    "soft_solimp",
 )
 OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
 BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split them off
@@ -76,9 +79,11 @@ def variant_options(variant: str) -> dict:
 def variant_model(mj_model: mujoco.MjModel, variant: str) -> mujoco.MjModel:
     """A copy of ``mj_model`` with the ``variant``'s block pairs switched off."""
     variant_options(variant)  # a ValueError for an unknown variant
-    if variant not in BOX_DIAGNOSTICS and variant != "no_ant_walls":
+    if variant not in BOX_DIAGNOSTICS and variant not in ("no_ant_walls", "soft_solimp"):
         return copy.deepcopy(mj_model)  # as built, or an option already in the env's model
     m = copy.deepcopy(mj_model)
+    if variant == "soft_solimp":
+        m.geom_solimp[:, :3] = (0.8, 0.8, 0.01)
     names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or "" for i in range(m.ngeom)]
     blocks = [i for i, n in enumerate(names) if n.startswith("block") and n.endswith("_geom")]
     if variant == "no_block_border":
