@@ -309,11 +309,15 @@ def blocks_xml(maze: Maze, contacts: str = "point") -> str:
     its centre point with the box inflated by the block's half-size ``h`` (the Minkowski sum
     of two axis-aligned boxes is the box of half-size ``w + h``): same distance, same normal,
     and, with no rotation, the same generalised force wherever on the face it acts. So in
-    ``"point"`` a sphere of radius ``BLOCK_CORE_RADIUS`` at the block's centre touches the
+    ``"point"`` spheres of radius ``r = BLOCK_CORE_RADIUS`` at the block's centre touch the
     walls and platforms inflated by ``h − r`` and the floor and border planes moved by
     ``h − r``: sphere–box and sphere–plane pairs, one contact each, instead of MJX's
-    box–box (separating axes and face clipping, 8 contacts) and plane–box (4) routines. The
-    corners are rounded by ``r``; the ant still touches the block's real box. ``"box"`` is
+    box–box (separating axes and face clipping) and plane–box routines. There are
+    ``BLOCK_CORE_POINTS`` = 4 coincident spheres because a face resting on a face gives
+    four contacts, and where the block cannot move along the normal (Push's floor) each
+    contact's normal force, hence the friction, is set by the constraint regularisation,
+    so the count matters. The corners are rounded by ``r``; the ant still touches the
+    block's real box. ``"box"`` is
     the direct model (the block's box collides with everything). One block at most in
     ``"point"`` (blocks would not touch each other).
     """
