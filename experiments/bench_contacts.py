@@ -56,6 +56,7 @@ OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
 BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split them off
 BIT_BLOCK_WALL = 64  # a fresh bit: wall boxes that only the block touches (no_ant_walls)
 BOX_DIAGNOSTICS = ("no_block_border", "no_block_floor", "no_block_walls", "no_block")
+MODEL_EDITS = (*BOX_DIAGNOSTICS, "no_ant_walls", "soft_solimp")  # variants that edit the model
 
 
 def variant_options(variant: str) -> dict:
@@ -79,7 +80,7 @@ def variant_options(variant: str) -> dict:
 def variant_model(mj_model: mujoco.MjModel, variant: str) -> mujoco.MjModel:
     """A copy of ``mj_model`` with the ``variant``'s block pairs switched off."""
     variant_options(variant)  # a ValueError for an unknown variant
-    if variant not in BOX_DIAGNOSTICS and variant not in ("no_ant_walls", "soft_solimp"):
+    if variant not in MODEL_EDITS:
         return copy.deepcopy(mj_model)  # as built, or an option already in the env's model
     m = copy.deepcopy(mj_model)
     if variant == "soft_solimp":

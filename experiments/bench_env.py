@@ -52,7 +52,6 @@ def prepare(env, n: int, steps: int, env_compiler_options: bool = True) -> dict:
 def time_prepared(p: dict, repeats: int) -> dict:
     """Best-of-``repeats`` env steps/s of a :func:`prepare`d rollout (after one warm-up)."""
     compiled, state = p["compiled"], p.pop("state")
-    steps = None
     with benchlib.device_lock():
         state, success = compiled(state, jax.random.PRNGKey(1))
         jax.block_until_ready(state)
@@ -71,10 +70,6 @@ def time_prepared(p: dict, repeats: int) -> dict:
         "steps_per_s": p["n"] * steps / best,
         "nan": nan,
     }
-
-
-def measure(env, n: int, steps: int, repeats: int, env_compiler_options: bool = True) -> dict:
-    return time_prepared(prepare(env, n, steps, env_compiler_options), repeats)
 
 
 def main(argv=None) -> None:
@@ -162,7 +157,8 @@ def main(argv=None) -> None:
             )
             write(partial=True)
 
-    env = benchlib.environment()
+    path = write(partial=False)
+    env = record["environment"]
     print(
         f"\nbench-env on {env['platform']} ({env['device_kind']}), options {options or 'default'}"
     )
@@ -177,7 +173,7 @@ def main(argv=None) -> None:
             ("nan", "NaN", ""),
         ],
     )
-    print(f"wrote {write(partial=False)}")
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

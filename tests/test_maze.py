@@ -154,7 +154,9 @@ def test_point_block_contacts_replace_box_pairs_with_sphere_pairs():
         assert box.contype[0] == 0 and box.conaffinity[0] == maze.BIT_BLOCK
         cores = [m.geom(f"block0_core_{i}") for i in range(maze.BLOCK_CORE_POINTS)]
         assert all(c.type[0] == mujoco.mjtGeom.mjGEOM_SPHERE for c in cores)
-        names = [m.geom(i).name for i in range(m.ngeom) if m.geom_conaffinity[i] & maze.BIT_BLOCK_CORE]
+        names = [
+            m.geom(i).name for i in range(m.ngeom) if m.geom_conaffinity[i] & maze.BIT_BLOCK_CORE
+        ]
         assert "block_core_floor" in names
         half = box.size - maze.BLOCK_CORE_RADIUS
         if task == "antpush":
@@ -171,3 +173,11 @@ def test_point_block_contacts_replace_box_pairs_with_sphere_pairs():
             )
     with pytest.raises(ValueError, match=r"block_contacts 'mesh': allowed \('point', 'box'\)"):
         envs.make("antpush", block_contacts="mesh")
+
+
+def test_point_block_contacts_refuse_two_blocks():
+    """The centre points would not touch each other, so two blocks need "box"."""
+    two = maze.Maze.create([[1, 1, 1, 1], [1, "r", "XY", 1], [1, "XY", 0, 1], [1, 1, 1, 1]], 4.0)
+    with pytest.raises(ValueError, match=r'supports one movable block; use "box"'):
+        maze.blocks_xml(two, "point")
+    assert maze.blocks_xml(two, "box").count("<body") == 2
