@@ -14,6 +14,10 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 - ``no_block_floor``: the block stops touching the floor.
 - ``no_block_walls``: the block stops touching the wall boxes and border planes (box–box).
 - ``no_block``: the block touches nothing (its pairs with the ant too).
+- ``static_block``: the block's slide joints removed (a static box welded to the world, nv
+  back to the plain ant's 14): the ant still touches it, the block's own pairs with walls
+  and floor drop (MuJoCo skips pairs of two static bodies). Against ``no_block`` (the DOFs
+  stay, every block contact goes) it tells the block's two DOFs from its contacts.
 - ``soft_solimp``: every geom's solimp set to the mazes' without blocks (.8, .8, .01)
   instead of (.995, .995, .01): prices the stiffer contacts' solver iterations.
 - ``no_ant_walls``: the ant's spheres (torso, foot tips) stop touching the wall boxes
@@ -32,6 +36,7 @@ from __future__ import annotations
 import argparse
 import copy
 import functools
+import re
 import time
 
 import jax
@@ -51,6 +56,7 @@ VARIANTS = (
     "no_block",
     "no_ant_walls",
     "soft_solimp",
+    "static_block",
 )
 OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
 BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split them off
@@ -77,9 +83,23 @@ def variant_options(variant: str) -> dict:
     )
 
 
-def variant_model(mj_model: mujoco.MjModel, variant: str) -> mujoco.MjModel:
-    """A copy of ``mj_model`` with the ``variant``'s block pairs switched off."""
+BLOCK_JOINT = re.compile(r'<joint name="block\d+_[xyz]"[^>]*/>')
+
+
+def static_block_model(xml: str) -> mujoco.MjModel:
+    """The model of ``xml`` (a task's MJCF) with the movable blocks' slide joints removed."""
+    stripped, n = BLOCK_JOINT.subn("", xml)
+    if n == 0:
+        raise ValueError("static_block: the task has no movable block")
+    return mujoco.MjModel.from_xml_string(stripped)
+
+
+def variant_model(mj_model: mujoco.MjModel, variant: str, xml: str = "") -> mujoco.MjModel:
+    """A copy of ``mj_model`` with the ``variant``'s block pairs switched off (``xml``: the
+    task's MJCF, for ``static_block``, which changes the model's joints)."""
     variant_options(variant)  # a ValueError for an unknown variant
+    if variant == "static_block":
+        return static_block_model(xml)
     if variant not in MODEL_EDITS:
         return copy.deepcopy(mj_model)  # as built, or an option already in the env's model
     m = copy.deepcopy(mj_model)
@@ -119,13 +139,21 @@ def variant_program(task: str, variant: str, n: int):
     ``task``'s model with ``variant`` applied, compiled for ``n`` reset states."""
     options = variant_options(variant)
     env = envs.make(task, **options)
-    model = mjx.put_model(variant_model(env.mj_model, variant))
+    mj_model = variant_model(env.mj_model, variant, getattr(env, "xml", ""))
+    model = mjx.put_model(mj_model)
     step = jax.vmap(lambda d: mjx.step(model, d))
 
     def chain(d):
         return jax.lax.scan(lambda d, _: (step(d), None), d, None, length=REPS)[0]
 
     data = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n)).pipeline_state
+    if mj_model.nv != env.mj_model.nv:  # static_block: the blocks' coordinates come last
+        def own(d):
+            return mjx.make_data(model).replace(
+                qpos=d.qpos[: mj_model.nq], qvel=d.qvel[: mj_model.nv], ctrl=d.ctrl
+            )
+
+        data = jax.vmap(own)(data)
     compiled, compile_s = benchlib.compile_fn(chain, data)
     return compiled, compile_s, data
 

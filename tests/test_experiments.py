@@ -214,3 +214,17 @@ def test_bench_devices_refuses_device_counts_it_cannot_run(capsys):
     with pytest.raises(SystemExit) as err:
         bench_devices.main(["--devices", "2,x"])
     assert err.value.code == 2 and "allowed a comma list of integers" in capsys.readouterr().err
+
+
+def test_static_block_variant_keeps_geoms_and_drops_the_block_dofs():
+    """bench_contacts' ``static_block`` diagnostic: the plain ant's DOFs, every geom kept."""
+    import envs
+    from experiments import bench_contacts
+
+    env = envs.make("antpush")
+    static = bench_contacts.static_block_model(env.xml)
+    assert (env.mj_model.nv, static.nv) == (16, 14)
+    assert static.ngeom == env.mj_model.ngeom
+    assert static.body("block0").weldid == 0  # welded to the world: a static box
+    with pytest.raises(ValueError, match="no movable block"):
+        bench_contacts.static_block_model(envs.make("antmaze").xml)

@@ -10,6 +10,6 @@ source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 timeout "${CONTACTS_TIMEOUT:-540}" python3 -m experiments.bench_contacts --envs "${N:-4096}" \
   --tasks "${TASKS:-antpush,antfall}" \
-  --variants "${VARIANTS:-full,block_box,no_block,soft_solimp}" \
+  --variants "${VARIANTS:-full,no_block,static_block,soft_solimp}" \
   --out "$OUT" --tag "gpu-n${N:-4096}" > "$OUT/contacts.log" 2>&1
 echo "bench_contacts rc=$?"; grep -v -i "warp\|deprecat" "$OUT/contacts.log" | tail -22
