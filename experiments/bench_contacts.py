@@ -148,6 +148,7 @@ def variant_program(task: str, variant: str, n: int):
 
     data = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n)).pipeline_state
     if mj_model.nv != env.mj_model.nv:  # static_block: the blocks' coordinates come last
+
         def own(d):
             return mjx.make_data(model).replace(
                 qpos=d.qpos[: mj_model.nq], qvel=d.qvel[: mj_model.nv], ctrl=d.ctrl
