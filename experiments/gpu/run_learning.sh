@@ -6,6 +6,10 @@
 # env steps/s on the H100 and had not learned to walk by 450k env steps; UPD=256 (the paper's
 # schedule at N=256) ran at 8.4k and walked by 150k (docs/gpu-notes.md #4, #8). Default UPD=64
 # (4x fewer than the paper's) is between them and not yet measured.
+# LR_SCALE (default 1) multiplies the low level's actor and critic learning rates (paper
+# 2e-4) and the encoder's (1e-4): with UPD < N each update carries N/UPD times the batch, and
+# the usual remedy for fewer, larger steps is a larger step size (sqrt(N/UPD) is the cautious
+# rule); not yet measured (docs/gpu-notes.md, plan).
 # Highest matmul precision (physics). metrics.csv, config.json, latents.tgz and the log come back
 # under $OUT; copy them to results/table3-gpu/raw/<task>-deterministic-hlps/ (σ = 0 runs), collect
 # with experiments.paper.collect into results/table3-gpu/, write its manifest.json (device,
@@ -24,6 +28,11 @@ args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
       --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
       --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir /tmp/runs --run "$run" --quiet
       --time-limit "${TIME_LIMIT:-540}" --devices "${DEVICES:-1}")
+if [ "${LR_SCALE:-1}" != 1 ]; then
+  lr() { python3 -c "print($1 * ${LR_SCALE})"; }
+  args+=(--hlps.low.actor-lr "$(lr 2e-4)" --hlps.low.critic-lr "$(lr 2e-4)"
+         --hlps.encoder-lr "$(lr 1e-4)")
+fi
 echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
 echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
 # --time-limit ends the run at the last interval boundary that fits (its evaluation done);
