@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from envs.base import check_precision
+from envs.base import RK4_UNROLLS, check_precision
 from envs.maze import (
     BIT_BLOCK,
     BIT_FLOOR,
@@ -56,6 +56,9 @@ class Physics:
     block_contacts: str = "point"
     # Matmul precision of the physics, whatever the global default (envs.base.physics_frames)
     matmul_precision: str = "highest"
+    # Stages of MJX's RK4 loop unrolled at trace time (envs.base.rk4_unroll): 1 compiles two
+    # copies of the forward pass per physics step instead of four, same values; MJX uses 3
+    rk4_unroll: int = 1
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -67,6 +70,8 @@ class Physics:
         if not self.timestep > 0:
             raise ValueError(f"timestep must be > 0, got {self.timestep}")
         check_precision(self.matmul_precision)
+        if self.rk4_unroll not in RK4_UNROLLS:
+            raise ValueError(f"rk4_unroll {self.rk4_unroll!r}: allowed {RK4_UNROLLS}")
         for name in ("frame_skip", "solver_iterations", "ls_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -198,7 +198,11 @@ class AntMazeEnv(MjxGoalEnv):
         """One control step: ``frame_skip`` physics steps, then the xy noise."""
         data = state.pipeline_state.replace(ctrl=jnp.clip(action, -1.0, 1.0) * self._torque)
         data = physics_frames(
-            self.mjx_model, data, self.physics.frame_skip, self.physics.matmul_precision
+            self.mjx_model,
+            data,
+            self.physics.frame_skip,
+            self.physics.matmul_precision,
+            self.physics.rk4_unroll,
         )
         rng, k_noise = jax.random.split(state.info["rng"])
         if self.xy_noise > 0:

@@ -7,7 +7,11 @@ trainer logs ``compiled in … s`` (its interval and evaluation programs, compil
 threads) and the process's wall time is timed around it. The cold and the warm run must
 write identical metrics: a cache that changed a result would be a bug. Then, in this
 process, the programs of a run shorter than one interval with and without the full-interval
-program (:func:`short_run_programs`).
+program (:func:`short_run_programs`), and the full-interval and evaluation programs with
+MJX's RK4 traced unrolled (MJX's 3, the baseline) against rolled (``envs.base.rk4_unroll``,
+the default; :func:`rk4_programs`), each also run once (run time; "same metrics" is
+bit-equality of the interval's output, which float32 rounding can break: the two programs
+fuse differently).
 
     python -m experiments.bench_compile                          # antmaze, HLPS, 16 envs
     python -m experiments.bench_compile --task pointmaze --runs 3
@@ -91,6 +95,52 @@ def short_run_programs(args) -> list[dict]:
     return rows
 
 
+def rk4_programs(args) -> list[dict]:
+    """The programs of a learning run (full interval + evaluation) compiled with the env's
+    RK4 stage loop unrolled as MJX does (3, the baseline) and rolled (1, the default), in this
+    process, a fresh :class:`Programs` each; then one interval run of each (wall time,
+    metrics compared)."""
+    import jax
+    import numpy as np
+
+    import envs
+    from hlps_jax.config import parse_args
+    from hlps_jax.train import Programs
+
+    argv = [
+        "--task", args.task, "--agent", args.agent, "--num-envs", str(args.num_envs),
+        "--seeds", str(args.seeds), "--steps", str(args.steps), "--eval-every", str(args.steps),
+    ]  # fmt: skip
+    config, _ = parse_args(argv, envs.names())
+    rows, outs = [], []
+    for unroll in (3, 1):
+        env = envs.make(config.task, **config.env.options(config.task), rk4_unroll=unroll)
+        programs = Programs(config, env)
+        state = programs.init(jax.random.PRNGKey(0))
+        t0 = time.perf_counter()
+        run_interval, _ = programs.compiled(state)
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(run_interval(state, config.interval_steps))
+        outs.append(out)
+        rows.append(
+            {
+                "what": f"interval + evaluation, RK4 unroll {unroll}"
+                + (" (MJX's, baseline)" if unroll == 3 else " (default)"),
+                "compile_s": compile_s,
+                "interval_s": time.perf_counter() - t0,
+                "same_metrics": None,
+            }
+        )
+        print(rows[-1], flush=True)
+    same = all(
+        np.array_equal(np.asarray(a), np.asarray(b))
+        for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1]), strict=True)
+    )
+    rows[1].update(compile_ratio=rows[1]["compile_s"] / rows[0]["compile_s"], same_metrics=same)
+    return rows
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="antmaze")
@@ -101,6 +151,9 @@ def main(argv=None) -> None:
     parser.add_argument("--runs", type=int, default=2, help="processes: 1 cold, then warm ones")
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
+    parser.add_argument(
+        "--only-rk4", action="store_true", help="only the RK4 unroll rows (no processes)"
+    )
     args = parser.parse_args(argv)
     benchlib.no_compilation_cache()
     import envs
@@ -119,7 +172,7 @@ def main(argv=None) -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         cache, runs_dir = Path(tmp) / "cache", Path(tmp) / "runs"
-        for i in range(args.runs):
+        for i in range(0 if args.only_rk4 else args.runs):
             res = train_once(args, cache, runs_dir, f"r{i}")
             files = list(cache.iterdir()) if cache.exists() else []
             row = {
@@ -145,14 +198,15 @@ def main(argv=None) -> None:
             rows.append(row)
             print(row, flush=True)
 
-    short = short_run_programs(args)
+    short = [] if args.only_rk4 else short_run_programs(args)
+    rk4 = rk4_programs(args)
     device = benchlib.environment()["device_kind"]
     print(
         f"\ntrainer compile with XLA's persistent cache: {args.task}, {args.agent}, "
         f"{args.num_envs} envs x {args.seeds} seeds, {args.steps} env steps per process ({device})"
     )
     benchlib.print_table(
-        rows + short,
+        rows + short + rk4,
         [
             ("what", "run", "s"),
             ("compile_s", "compile s", ".1f"),
@@ -161,6 +215,7 @@ def main(argv=None) -> None:
             ("wall_ratio", "x cold", ".2f"),
             ("cache_files", "cache files", "d"),
             ("cache_mb", "cache MB", ".1f"),
+            ("interval_s", "interval run s", ".1f"),
             ("same_metrics", "same metrics", ""),
         ],
     )
@@ -173,6 +228,7 @@ def main(argv=None) -> None:
         "steps": args.steps,
         "rows": rows,
         "short_run": short,
+        "rk4_unroll": rk4,
         "environment": benchlib.environment(),
     }
     print("wrote", benchlib.write_json("compile", record, args.out, args.tag))

@@ -297,3 +297,42 @@ def test_physics_matmuls_keep_their_precision_whatever_the_global_default():
         envs.make("antmaze", matmul_precision="tf32")
     with pytest.raises(ValueError, match=r"matmul_precision 'x': allowed"):
         envs.make("reacher7dof", matmul_precision="x")
+
+
+RK4_TOY = """
+<mujoco><option integrator="RK4" timestep="0.01"/>
+<worldbody><geom type="plane" size="5 5 .1"/>
+  <body pos="0 0 .3"><freejoint/><geom type="box" size=".1 .1 .1"/></body>
+  <body pos="1 0 1"><joint type="hinge" axis="0 1 0"/>
+    <geom type="capsule" fromto="0 0 0 .5 0 0" size=".05"/></body>
+</worldbody></mujoco>
+"""
+
+
+def test_rk4_unroll_changes_the_program_not_the_values():
+    """envs.base.rk4_unroll: MJX's RK4 traced with its stage loop rolled (1, the default)
+    gives bit-identical states to MJX's own unroll of 3 over 20 steps (a box landing on the
+    floor, a swinging pendulum), compiles to a smaller program, and leaves MJX's module as
+    it was; bad values name the allowed ones."""
+    import mujoco
+    from mujoco import mjx
+    from mujoco.mjx._src import forward as mjx_forward
+
+    from envs import base
+
+    mj_model = mujoco.MjModel.from_xml_string(RK4_TOY)
+    model = mjx.put_model(mj_model)
+    data = mjx.make_data(model).replace(qvel=jnp.arange(7.0) * 0.1)
+    runs, sizes = {}, {}
+    for unroll in (1, 3):
+        f = jax.jit(lambda d, u=unroll: base.physics_frames(model, d, 20, "highest", u))
+        compiled = f.lower(data).compile()
+        sizes[unroll] = len(compiled.as_text())
+        runs[unroll] = compiled(data)
+    for a, b in zip(jax.tree.leaves(runs[1]), jax.tree.leaves(runs[3]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(runs[1].qpos[2]) < 0.2  # the box fell and rests near z = 0.1
+    assert sizes[1] < 0.75 * sizes[3]
+    assert mjx_forward.jax is jax
+    with pytest.raises(ValueError, match=r"rk4_unroll 4: allowed \(1, 2, 3\)"):
+        envs.make("antmaze", rk4_unroll=4)
