@@ -57,7 +57,8 @@ class Physics:
     # Matmul precision of the physics, whatever the global default (envs.base.physics_frames)
     matmul_precision: str = "highest"
     # Stages of MJX's RK4 loop unrolled at trace time (envs.base.rk4_unroll): 1 compiles two
-    # copies of the forward pass per physics step instead of four, same values; MJX uses 3
+    # copies of the forward pass per physics step instead of four, the same operations (states
+    # equal up to float32 rounding, ≤ 5e-7 after a Push control step); MJX uses 3
     rk4_unroll: int = 1
 
     def __post_init__(self):

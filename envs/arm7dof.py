@@ -402,6 +402,7 @@ class Arm7DofEnv(MjxGoalEnv):
         """One control step: ``frame_skip`` physics steps with ctrl = clip(a, −1, 1)·limit,
         then the kinematics of the new state (positions in obs are of the new qpos)."""
         data = state.pipeline_state.replace(ctrl=jnp.clip(action, -1.0, 1.0) * self._ctrl)
+        # The reacher's RK4 is traced rolled too (envs.base.rk4_unroll's default; no option here).
         data = physics_frames(self.mjx_model, data, self.frame_skip, self.matmul_precision)
         with jax.default_matmul_precision(self.matmul_precision):
             data = mjx.kinematics(self.mjx_model, data)
