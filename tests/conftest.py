@@ -17,14 +17,16 @@ def rng(request):
     return np.random.default_rng(seed)
 
 
-ROLLOUT_ENVS, ROLLOUT_STEPS, ROLLOUT_CALLS, ROLLOUT_EPISODE = 16, 200, 3, 150
+# 2 programs of 150 steps, episodes of 100: 3 auto-resets per env, one of them in each program
+# and the programs' seam mid-episode.
+ROLLOUT_ENVS, ROLLOUT_STEPS, ROLLOUT_CALLS, ROLLOUT_EPISODE = 16, 150, 2, 100
 
 
 class Rollout:
-    """A task's env (episode_length 150, so auto-resets happen) with one compiled program:
-    ``run(state, key)`` = ``ROLLOUT_STEPS`` steps of ``ROLLOUT_ENVS`` envs under uniform
-    random actions through :class:`envs.VmapAutoReset`, returning the final state and the
-    per-step (torso xyz, goal, done, t, final_obs, obs-is-finite)."""
+    """A task's env (episode_length ``ROLLOUT_EPISODE``, so auto-resets happen) with one
+    compiled program: ``run(state, key)`` = ``ROLLOUT_STEPS`` steps of ``ROLLOUT_ENVS``
+    envs under uniform random actions through :class:`envs.VmapAutoReset`, returning the
+    final state and the per-step (torso xyz, goal, done, t, final_obs, obs-is-finite)."""
 
     def __init__(self, name):
         import jax
@@ -87,3 +89,30 @@ def rollout():
         return _ROLLOUTS[name]
 
     return get
+
+
+def shared_group(fixture, task=None):
+    """The xdist group of the tests that use the shared ``fixture`` (for ``task``)."""
+    return f"{fixture}[{task}]" if task else fixture
+
+
+def pytest_collection_modifyitems(config, items):
+    """``make test`` distributes with ``--dist loadgroup``: every test that uses one of this
+    suite's module- or session-scoped fixtures joins that fixture's group (per ``name``
+    parameter, for the per-task factories), so each such fixture is built, compiled and run
+    in one worker instead of in both. Tests may also name a group themselves."""
+    for item in items:
+        if item.get_closest_marker("xdist_group"):
+            continue
+        info = getattr(item, "_fixtureinfo", None)
+        for name in info.names_closure if info else ():
+            defs = info.name2fixturedefs.get(name)
+            fixture = defs[-1] if defs else None
+            module = getattr(getattr(fixture, "func", None), "__module__", "")
+            if fixture is None or fixture.scope not in ("module", "session"):
+                continue
+            if not (module == "conftest" or module.startswith("test_")):
+                continue  # pytest's own (tmp_path_factory, ...)
+            task = getattr(item, "callspec", None) and item.callspec.params.get("name")
+            item.add_marker(pytest.mark.xdist_group(shared_group(f"{module}.{name}", task)))
+            break

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import shared_group
 from mujoco import mjx
 
 import envs
@@ -15,7 +16,8 @@ _STEPPERS: dict = {}
 
 
 def stepper(name):
-    """(env without noise, jitted env.step) shared by the tests of this file."""
+    """(env without noise, jitted env.step) shared by the tests of this file (those of one
+    task share an xdist group, so the step compiles in one worker)."""
     if name not in _STEPPERS:
         env = envs.make(name, xy_noise=0.0)
         _STEPPERS[name] = (env, jax.jit(env.step))
@@ -45,7 +47,10 @@ C_CASES = {"antmaze": (0.5, 1.3), "antpush": (-1.0, 2.9), "antfall": (0.0, 0.0)}
 TORSO_ATOL = {"antmaze": 1e-2, "antpush": 1e-2, "antfall": 3e-2}
 
 
-@pytest.mark.parametrize("name", list(C_CASES))
+@pytest.mark.parametrize(
+    "name",
+    [pytest.param(n, marks=pytest.mark.xdist_group(shared_group("stepper", n))) for n in C_CASES],
+)
 def test_one_control_step_agrees_with_the_c_engine(name):
     env, step = stepper(name)
     d, rng = settled_c_state(env, C_CASES[name])
@@ -68,6 +73,7 @@ def test_one_control_step_agrees_with_the_c_engine(name):
     assert np.abs(qpos - d.qpos).max() > 0  # a real comparison, not the same numbers
 
 
+@pytest.mark.xdist_group(shared_group("stepper", "antfall"))
 def test_fall_block_drops_into_the_chasm_when_pushed():
     env, step = stepper("antfall")
     m = env.mj_model
@@ -114,15 +120,15 @@ def test_walls_hold_platforms_carry_and_nothing_is_nan(rollout, name):
     assert moved > 0.05  # the ant really moves (noise and random torques)
 
 
+@pytest.mark.xdist_group(shared_group("conftest.rollout", "antmaze"))
 def test_same_rng_same_trajectory(rollout):
     r = rollout("antmaze")
     state0 = r.reset(jax.random.split(jax.random.PRNGKey(0), 16))
+    # The cached trajectory's first program ran from the same state and key: a rerun repeats it.
     _, a = r.run(state0, jax.random.PRNGKey(100))
-    _, b = r.run(state0, jax.random.PRNGKey(100))
-    _, c = r.run(state0, jax.random.PRNGKey(101))
-    np.testing.assert_array_equal(a["xyz"], b["xyz"])
-    assert not np.array_equal(a["xyz"], c["xyz"])
     np.testing.assert_array_equal(a["xyz"], r.trajectory()[1]["xyz"][: a["xyz"].shape[0]])
+    _, c = r.run(state0, jax.random.PRNGKey(101))
+    assert not np.array_equal(a["xyz"], c["xyz"])
 
 
 @pytest.mark.parametrize("name", MAZES)
