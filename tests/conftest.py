@@ -89,30 +89,3 @@ def rollout():
         return _ROLLOUTS[name]
 
     return get
-
-
-def shared_group(fixture, task=None):
-    """The xdist group of the tests that use the shared ``fixture`` (for ``task``)."""
-    return f"{fixture}[{task}]" if task else fixture
-
-
-def pytest_collection_modifyitems(config, items):
-    """``make test`` distributes with ``--dist loadgroup``: every test that uses one of this
-    suite's module- or session-scoped fixtures joins that fixture's group (per ``name``
-    parameter, for the per-task factories), so each such fixture is built, compiled and run
-    in one worker instead of in both. Tests may also name a group themselves."""
-    for item in items:
-        if item.get_closest_marker("xdist_group"):
-            continue
-        info = getattr(item, "_fixtureinfo", None)
-        for name in info.names_closure if info else ():
-            defs = info.name2fixturedefs.get(name)
-            fixture = defs[-1] if defs else None
-            module = getattr(getattr(fixture, "func", None), "__module__", "")
-            if fixture is None or fixture.scope not in ("module", "session"):
-                continue
-            if not (module == "conftest" or module.startswith("test_")):
-                continue  # pytest's own (tmp_path_factory, ...)
-            task = getattr(item, "callspec", None) and item.callspec.params.get("name")
-            item.add_marker(pytest.mark.xdist_group(shared_group(f"{module}.{name}", task)))
-            break

@@ -10,7 +10,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import shared_group
 
 import envs
 from envs.arm7dof import CPU_COMPILER_OPTIONS, PUSHER_GOAL, arm_xml, reacher_ee_fk
@@ -200,7 +199,6 @@ def test_one_control_step_agrees_with_the_c_engine(arm, name, rng):
         np.testing.assert_allclose(got_v[:4, 8], want_v[:4, 8], atol=1e-5)
 
 
-@pytest.mark.xdist_group(shared_group("test_arm7dof.arm", "reacher7dof"))
 def test_reacher_resets_sample_the_goal_and_start_at_rest(arm):
     a = arm("reacher7dof")
     s = many_resets(a)
@@ -221,7 +219,6 @@ def test_reacher_resets_sample_the_goal_and_start_at_rest(arm):
     assert np.abs(np.asarray(ev.obs[:, :14])).max() == 0
 
 
-@pytest.mark.xdist_group(shared_group("test_arm7dof.arm", "pusher7dof"))
 def test_pusher_resets_randomise_object_and_arm_velocity(arm):
     a = arm("pusher7dof")
     s = many_resets(a)

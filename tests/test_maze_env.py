@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import shared_group
 from mujoco import mjx
 
 import envs
@@ -16,8 +15,7 @@ _STEPPERS: dict = {}
 
 
 def stepper(name):
-    """(env without noise, jitted env.step) shared by the tests of this file (those of one
-    task share an xdist group, so the step compiles in one worker)."""
+    """(env without noise, jitted env.step) shared by the tests of this file."""
     if name not in _STEPPERS:
         env = envs.make(name, xy_noise=0.0)
         _STEPPERS[name] = (env, jax.jit(env.step))
@@ -47,10 +45,7 @@ C_CASES = {"antmaze": (0.5, 1.3), "antpush": (-1.0, 2.9), "antfall": (0.0, 0.0)}
 TORSO_ATOL = {"antmaze": 1e-2, "antpush": 1e-2, "antfall": 3e-2}
 
 
-@pytest.mark.parametrize(
-    "name",
-    [pytest.param(n, marks=pytest.mark.xdist_group(shared_group("stepper", n))) for n in C_CASES],
-)
+@pytest.mark.parametrize("name", list(C_CASES))
 def test_one_control_step_agrees_with_the_c_engine(name):
     env, step = stepper(name)
     d, rng = settled_c_state(env, C_CASES[name])
@@ -73,7 +68,6 @@ def test_one_control_step_agrees_with_the_c_engine(name):
     assert np.abs(qpos - d.qpos).max() > 0  # a real comparison, not the same numbers
 
 
-@pytest.mark.xdist_group(shared_group("stepper", "antfall"))
 def test_fall_block_drops_into_the_chasm_when_pushed():
     env, step = stepper("antfall")
     m = env.mj_model
@@ -120,7 +114,6 @@ def test_walls_hold_platforms_carry_and_nothing_is_nan(rollout, name):
     assert moved > 0.05  # the ant really moves (noise and random torques)
 
 
-@pytest.mark.xdist_group(shared_group("conftest.rollout", "antmaze"))
 def test_same_rng_same_trajectory(rollout):
     r = rollout("antmaze")
     state0 = r.reset(jax.random.split(jax.random.PRNGKey(0), 16))

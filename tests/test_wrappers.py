@@ -1,11 +1,9 @@
 """envs.wrappers.VmapAutoReset: every episode end really resamples start and goal."""
 
 import numpy as np
-import pytest
-from conftest import ROLLOUT_ENVS, ROLLOUT_EPISODE, shared_group
+from conftest import ROLLOUT_ENVS, ROLLOUT_EPISODE
 
 
-@pytest.mark.xdist_group(shared_group("conftest.rollout", "antmaze"))
 def test_auto_reset_resamples_goal_and_start_and_keeps_the_final_obs(rollout):
     r = rollout("antmaze")
     _, rec = r.trajectory()
