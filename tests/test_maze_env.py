@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import ROLLOUT_ENVS
 from mujoco import mjx
 
 import envs
@@ -116,7 +117,7 @@ def test_walls_hold_platforms_carry_and_nothing_is_nan(rollout, name):
 
 def test_same_rng_same_trajectory(rollout):
     r = rollout("antmaze")
-    state0 = r.reset(jax.random.split(jax.random.PRNGKey(0), 16))
+    state0 = r.reset(jax.random.split(jax.random.PRNGKey(0), ROLLOUT_ENVS))
     # The cached trajectory's first program ran from the same state and key: a rerun repeats it.
     _, a = r.run(state0, jax.random.PRNGKey(100))
     np.testing.assert_array_equal(a["xyz"], r.trajectory()[1]["xyz"][: a["xyz"].shape[0]])
