@@ -11,10 +11,12 @@ program (:func:`short_run_programs`), and the full-interval and evaluation progr
 MJX's RK4 traced unrolled (MJX's 3, the baseline) against rolled (``envs.base.rk4_unroll``,
 the default; :func:`rk4_programs`), each also run once (run time; "same metrics" is
 bit-equality of the interval's output, which float32 rounding can break: the two programs
-fuse differently).
+fuse differently, and a learning interval amplifies it; "1-step qpos diff" is the largest
+difference of qpos after one control step from the same reset state, the physics' own).
 
     python -m experiments.bench_compile                          # antmaze, HLPS, 16 envs
     python -m experiments.bench_compile --task pointmaze --runs 3
+    python -m experiments.bench_compile --only-rk4               # the RK4 rows alone
 """
 
 from __future__ import annotations
@@ -112,9 +114,14 @@ def rk4_programs(args) -> list[dict]:
         "--seeds", str(args.seeds), "--steps", str(args.steps), "--eval-every", str(args.steps),
     ]  # fmt: skip
     config, _ = parse_args(argv, envs.names())
-    rows, outs = [], []
+    rows, outs, steps = [], [], []
     for unroll in (3, 1):
         env = envs.make(config.task, **config.env.options(config.task), rk4_unroll=unroll)
+        # One control step (10 RK4 frames) from the same reset state: the physics' difference
+        # between the two traces, before a learning run's chaos amplifies it.
+        first = env.reset(jax.random.PRNGKey(0))
+        action = jax.random.uniform(jax.random.PRNGKey(1), (env.action_size,), minval=-1)
+        steps.append(np.asarray(jax.jit(env.step)(first, action).pipeline_state.qpos, np.float64))
         programs = Programs(config, env)
         state = programs.init(jax.random.PRNGKey(0))
         t0 = time.perf_counter()
@@ -137,7 +144,18 @@ def rk4_programs(args) -> list[dict]:
         np.array_equal(np.asarray(a), np.asarray(b))
         for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1]), strict=True)
     )
-    rows[1].update(compile_ratio=rows[1]["compile_s"] / rows[0]["compile_s"], same_metrics=same)
+    differ = [
+        float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)), initial=0.0))
+        for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1]), strict=True)
+        if np.issubdtype(np.asarray(a).dtype, np.floating)
+    ]
+    rows[1].update(
+        compile_ratio=rows[1]["compile_s"] / rows[0]["compile_s"],
+        same_metrics=same,
+        one_step_qpos_max_abs_diff=float(np.max(np.abs(steps[0] - steps[1]))),
+        interval_leaves_differing=sum(d > 0 for d in differ),
+        interval_float_leaves=len(differ),
+    )
     return rows
 
 
@@ -166,7 +184,7 @@ def main(argv=None) -> None:
     for name in ("num_envs", "seeds", "steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.runs < 2:
+    if args.runs < 2 and not args.only_rk4:
         parser.error(f"--runs must be >= 2 (one cold, at least one warm), got {args.runs}")
 
     rows = []
@@ -217,6 +235,7 @@ def main(argv=None) -> None:
             ("cache_mb", "cache MB", ".1f"),
             ("interval_s", "interval run s", ".1f"),
             ("same_metrics", "same metrics", ""),
+            ("one_step_qpos_max_abs_diff", "1-step qpos diff", ".1e"),
         ],
     )
     record = {
