@@ -2,12 +2,45 @@
 float64 NumPy/SciPy written in the tests, or independent libraries run under x64."""
 
 import os
+import shutil
+import tempfile
+import uuid
 import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+
+def _run_cache_dir(config) -> Path:
+    """XLA's persistent compilation cache of this test run, shared by the xdist workers (one
+    run id for all): a program that one test compiled — in either worker, or for another
+    object with the same model — loads from disk in another test instead of compiling again.
+    Fresh per run, so no result depends on an earlier run."""
+    worker = getattr(config, "workerinput", None)
+    run = worker["testrunuid"] if worker else getattr(config.option, "testrunuid", None)
+    return Path(tempfile.gettempdir()) / f"hlps-jax-tests-xla-{run or os.getpid()}"
+
+
+def pytest_configure(config):
+    if not hasattr(config, "workerinput") and hasattr(config.option, "testrunuid"):
+        # xdist's controller: fix the run id now, before its workers start, so that they
+        # and this process name the same cache folder.
+        config.option.testrunuid = config.option.testrunuid or uuid.uuid4().hex
+    cache = str(_run_cache_dir(config))
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = cache  # this process, its workers, subprocesses
+    if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
+        import jax  # a process that runs tests: in case jax was imported before this hook
+
+        jax.config.update("jax_compilation_cache_dir", cache)
+
+
+def pytest_sessionfinish(session):
+    """The controller (or a run without workers) removes the run's cache at the end."""
+    if not hasattr(session.config, "workerinput"):
+        shutil.rmtree(_run_cache_dir(session.config), ignore_errors=True)
 
 
 @pytest.fixture
