@@ -395,10 +395,10 @@ def test_xy_methods_on_image_tasks_reveal_xy_to_the_agent_only():
     inner = env.env
     state = jax.jit(env.reset)(jax.random.PRNGKey(3))
     plain = jax.jit(inner.reset)(jax.random.PRNGKey(3))
-    step = jax.jit(env.step)
-    action = jnp.full(env.action_size, 0.5)
-    after = step(state, action)
-    after_plain = jax.jit(inner.step)(plain, action)
+    after = jax.jit(env.step)(state, jnp.full(env.action_size, 0.5))
+    # The image env's own observation of the stepped state (one physics program, not two).
+    ps = after.pipeline_state
+    after_plain = after.replace(obs=jax.jit(inner._obs)(ps.qpos, ps.qvel, after.info["goal"]))
     for s, p in ((state, plain), (after, after_plain)):
         xy = np.asarray(s.pipeline_state.qpos[:2])
         assert np.abs(xy).max() > 0.0

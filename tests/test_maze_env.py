@@ -16,10 +16,15 @@ _STEPPERS: dict = {}
 
 
 def stepper(name):
-    """(env without noise, jitted env.step) shared by the tests of this file."""
+    """(env without noise, jitted env.step) shared by the tests of this file.
+
+    The inputs are committed to the device first: jit compiles a separate executable for
+    uncommitted arguments (arrays built eagerly, e.g. by ``reset_eval`` or ``mjx.put_data``)
+    and for committed ones (its own outputs), so stepping a state twice would compile twice."""
     if name not in _STEPPERS:
         env = envs.make(name, xy_noise=0.0)
-        _STEPPERS[name] = (env, jax.jit(env.step))
+        jitted, device = jax.jit(env.step), jax.devices()[0]
+        _STEPPERS[name] = (env, lambda s, a: jitted(*jax.device_put((s, a), device)))
     return _STEPPERS[name]
 
 
