@@ -23,6 +23,10 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 - ``fused_linalg`` (a physics option): ``linalg="fused"``, MJX's dense Cholesky of the mass
   matrix and the Newton Hessian as fused elementwise code (``envs.linalg``) instead of
   LAPACK/cuSOLVER/cuBLAS calls; the block's two DOFs make those matrices 16 x 16.
+- ``nested_slides``: each block's two slide joints on two nested bodies (an outer body of
+  1e-9 mass sliding in x, the block sliding in y inside it), one joint per body as in the
+  ant's legs: same nq and nv, a tree one level deeper. Prices MJX's grouping of a body with
+  two joints against bodies with one.
 - ``no_ant_walls``: the ant's spheres (torso, foot tips) stop touching the wall boxes
   (sphere–box pairs; the border planes, the block and the floor stay).
 - ``pairs<K>`` (a physics option, not a diagnostic): MJX's broad phase keeps the ``K``
@@ -62,6 +66,7 @@ VARIANTS = (
     "soft_solimp",
     "static_block",
     "fused_linalg",
+    "nested_slides",
 )
 OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
 BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split them off
@@ -101,12 +106,38 @@ def static_block_model(xml: str) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(stripped)
 
 
+BLOCK_BODY = re.compile(
+    r'<body name="(block\d+)" (pos="[^"]*")>(<joint name="block\d+_x"[^>]*/>)'
+    r'(<joint name="block\d+_y"[^>]*/>)(.*?)</body>',
+    re.S,
+)
+
+
+def nested_slides_model(xml: str) -> mujoco.MjModel:
+    """The model of ``xml`` with each XY block's slides on two nested bodies (x outside)."""
+
+    def nest(mo):
+        name, pos, joint_x, joint_y, geoms = mo.groups()
+        massless = '<inertial pos="0 0 0" mass="1e-9" diaginertia="1e-9 1e-9 1e-9"/>'
+        return (
+            f'<body name="{name}_x" {pos}>{massless}{joint_x}'
+            f'<body name="{name}">{joint_y}{geoms}</body></body>'
+        )
+
+    nested, n = BLOCK_BODY.subn(nest, xml)
+    if n == 0:
+        raise ValueError("nested_slides: the task has no block sliding in x and y")
+    return mujoco.MjModel.from_xml_string(nested)
+
+
 def variant_model(mj_model: mujoco.MjModel, variant: str, xml: str = "") -> mujoco.MjModel:
     """A copy of ``mj_model`` with the ``variant``'s block pairs switched off (``xml``: the
     task's MJCF, for ``static_block``, which changes the model's joints)."""
     variant_options(variant)  # a ValueError for an unknown variant
     if variant == "static_block":
         return static_block_model(xml)
+    if variant == "nested_slides":
+        return nested_slides_model(xml)
     if variant not in MODEL_EDITS:
         return copy.deepcopy(mj_model)  # as built, or an option already in the env's model
     m = copy.deepcopy(mj_model)
@@ -144,12 +175,12 @@ REPS = 10  # mjx.step calls per timed program
 def variant_setup(task: str, variant: str, n: int):
     """``(env, mj_model, mjx_model, data)``: ``task``'s env and its model with ``variant``
     applied, and ``n`` reset states in that model's layout (``static_block`` drops the
-    blocks' coordinates, which come last)."""
+    blocks' coordinates, which come last; ``nested_slides`` has one more body)."""
     env = envs.make(task, **variant_options(variant))
     mj_model = variant_model(env.mj_model, variant, getattr(env, "xml", ""))
     model = mjx.put_model(mj_model)
     data = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n)).pipeline_state
-    if mj_model.nv != env.mj_model.nv:
+    if (mj_model.nv, mj_model.nbody) != (env.mj_model.nv, env.mj_model.nbody):
 
         def own(d):
             return mjx.make_data(model).replace(

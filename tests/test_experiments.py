@@ -230,6 +230,34 @@ def test_static_block_variant_keeps_geoms_and_drops_the_block_dofs():
         bench_contacts.static_block_model(envs.make("antmaze").xml)
 
 
+def test_nested_slides_variant_moves_the_block_as_the_task_does():
+    """bench_contacts' ``nested_slides`` diagnostic: same nq/nv, one more body, and in
+    MuJoCo's C engine the same trajectory as the task (the outer body's 1e-9 mass aside)."""
+    import mujoco
+    import numpy as np
+
+    import envs
+    from experiments import bench_contacts
+
+    env = envs.make("antpush")
+    nested = bench_contacts.nested_slides_model(env.xml)
+    m = env.mj_model
+    assert (nested.nq, nested.nv, nested.nbody) == (m.nq, m.nv, m.nbody + 1)
+    assert nested.body("block0").parentid == nested.body("block0_x").id
+    ours, theirs = mujoco.MjData(m), mujoco.MjData(nested)
+    rng = np.random.default_rng(0)
+    for d in (ours, theirs):
+        d.qvel[-2:] = (1.0, 0.5)  # the block slides
+    for _ in range(100):
+        ours.ctrl[:] = theirs.ctrl[:] = rng.uniform(-1, 1, m.nu)
+        mujoco.mj_step(m, ours)
+        mujoco.mj_step(nested, theirs)
+    assert abs(ours.qpos[-2]) > 0.01  # it moved
+    np.testing.assert_allclose(theirs.qpos, ours.qpos, atol=1e-4)
+    with pytest.raises(ValueError, match="no block sliding"):
+        bench_contacts.nested_slides_model(envs.make("antmaze").xml)
+
+
 def test_bench_stages_names_bad_models_and_stages_before_compiling(capsys):
     """bench_stages refuses an unknown task, variant, stage or thread count with the allowed
     values (before it switches the compilation cache off), and its stage list is MJX's
