@@ -132,7 +132,8 @@ def nested_slides_model(xml: str) -> mujoco.MjModel:
 
 def variant_model(mj_model: mujoco.MjModel, variant: str, xml: str = "") -> mujoco.MjModel:
     """A copy of ``mj_model`` with the ``variant``'s block pairs switched off (``xml``: the
-    task's MJCF, for ``static_block``, which changes the model's joints)."""
+    task's MJCF, for ``static_block`` and ``nested_slides``, which change the model's joints
+    and bodies)."""
     variant_options(variant)  # a ValueError for an unknown variant
     if variant == "static_block":
         return static_block_model(xml)
