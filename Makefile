@@ -33,10 +33,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-# Two workers; worksteal rebalances the long compile-bound tests at the tail (alone on this
-# 2-core machine: 15:56 against 16:25-16:41 with xdist's default "load").
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist worksteal tests
+	$(PY) -m pytest -q -n 2 tests
 
 bench: bench-gp bench-env bench-train bench-devices bench-hlps bench-compile
 
