@@ -73,6 +73,7 @@ BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split 
 BIT_BLOCK_WALL = 64  # a fresh bit: wall boxes that only the block touches (no_ant_walls)
 BOX_DIAGNOSTICS = ("no_block_border", "no_block_floor", "no_block_walls", "no_block")
 MODEL_EDITS = (*BOX_DIAGNOSTICS, "no_ant_walls", "soft_solimp")  # variants that edit the model
+XML_EDITS = ("static_block", "nested_slides")  # variants that rebuild the model from its MJCF
 
 
 def variant_options(variant: str) -> dict:
@@ -235,6 +236,12 @@ def main(argv=None) -> None:
             variant_options(v)
         except ValueError as e:
             parser.error(f"--variants: {e}")
+    for t in tasks:  # model edits that need a block: refuse before any compile thread starts
+        for v in (v for v in variants if v in XML_EDITS):
+            try:
+                variant_model(None, v, getattr(envs.make(t), "xml", ""))
+            except ValueError as e:
+                parser.error(f"--tasks {t} --variants {v}: {e}")
     if args.envs < 1 or args.repeats < 1:
         parser.error("--envs and --repeats must be >= 1")
     try:

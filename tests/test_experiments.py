@@ -230,7 +230,7 @@ def test_static_block_variant_keeps_geoms_and_drops_the_block_dofs():
         bench_contacts.static_block_model(envs.make("antmaze").xml)
 
 
-def test_nested_slides_variant_moves_the_block_as_the_task_does():
+def test_nested_slides_variant_moves_the_block_as_the_task_does(capsys):
     """bench_contacts' ``nested_slides`` diagnostic: same nq/nv, one more body, and in
     MuJoCo's C engine the same trajectory as the task (the outer body's 1e-9 mass aside)."""
     import mujoco
@@ -256,6 +256,13 @@ def test_nested_slides_variant_moves_the_block_as_the_task_does():
     np.testing.assert_allclose(theirs.qpos, ours.qpos, atol=1e-4)
     with pytest.raises(ValueError, match="no block sliding"):
         bench_contacts.nested_slides_model(envs.make("antmaze").xml)
+
+    with pytest.raises(SystemExit) as err:  # the CLI names it before compiling anything
+        bench_contacts.main(["--tasks", "antfall", "--variants", "full,nested_slides"])
+    assert err.value.code == 2
+    assert "--tasks antfall --variants nested_slides: nested_slides: the task has no block" in (
+        capsys.readouterr().err
+    )
 
 
 def test_bench_stages_names_bad_models_and_stages_before_compiling(capsys):
