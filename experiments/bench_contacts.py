@@ -225,7 +225,6 @@ def main(argv=None) -> None:
         help="programs compiled side by side (auto: one per program on accelerators, 1 on the CPU)",
     )
     args = parser.parse_args(argv)
-    benchlib.no_compilation_cache()
     tasks = [t for t in args.tasks.split(",") if t]
     variants = [v for v in args.variants.split(",") if v]
     bad_tasks = [t for t in tasks if t not in envs.names()]
@@ -248,6 +247,7 @@ def main(argv=None) -> None:
         benchlib.compile_threads(args.compile_threads, 1)
     except ValueError as e:
         parser.error(str(e))
+    benchlib.no_compilation_cache()  # after the argument checks: a usage error leaves it on
     rows = []
 
     def record():
