@@ -43,6 +43,22 @@ def pytest_sessionfinish(session):
         shutil.rmtree(_run_cache_dir(session.config), ignore_errors=True)
 
 
+# Fixtures that build something expensive once (a compiled env program, a training run) and
+# share it between tests. ``make test`` runs xdist with ``--dist loadgroup``: every test that
+# uses one of them goes to the same worker, so each is built once per run instead of once per
+# worker. Per-task fixtures are grouped per task (the test's ``name`` parameter).
+SHARED_FIXTURES = ("rollout", "arm", "agent_rollout", "hlps_run", "point_run", "one_host", "hiro")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        shared = [f for f in SHARED_FIXTURES if f in getattr(item, "fixturenames", ())]
+        if shared:
+            params = getattr(getattr(item, "callspec", None), "params", {})
+            task = params.get("name", "")
+            item.add_marker(pytest.mark.xdist_group(f"{shared[0]}:{task}"))
+
+
 @pytest.fixture
 def rng(request):
     """A NumPy generator seeded from the test's name: fresh inputs per test, reproducible."""
@@ -50,63 +66,93 @@ def rng(request):
     return np.random.default_rng(seed)
 
 
-# A small RK4 model for MJX-level checks: a box landing on the floor, a swinging pendulum.
+# A small RK4 model for MJX-level checks: a box landing on the floor, a swinging pendulum
+# (which never touches anything, so it has no collision pairs: less to compile).
 RK4_TOY = """
 <mujoco><option integrator="RK4" timestep="0.01"/>
 <worldbody><geom type="plane" size="5 5 .1"/>
   <body pos="0 0 .3"><freejoint/><geom type="box" size=".1 .1 .1"/></body>
   <body pos="1 0 1"><joint type="hinge" axis="0 1 0"/>
-    <geom type="capsule" fromto="0 0 0 .5 0 0" size=".05"/></body>
+    <geom type="capsule" fromto="0 0 0 .5 0 0" size=".05" contype="0" conaffinity="0"/></body>
 </worldbody></mujoco>
 """
 
 
-# 2 programs of 150 steps, episodes of 100: 3 auto-resets per env, one of them in each program
-# and the programs' seam mid-episode.
-ROLLOUT_ENVS, ROLLOUT_STEPS, ROLLOUT_CALLS, ROLLOUT_EPISODE = 16, 150, 2, 100
+# 2 calls of 75 steps, episodes of 50: 3 auto-resets per env, the calls' seam mid-episode.
+ROLLOUT_ENVS, ROLLOUT_STEPS, ROLLOUT_CALLS, ROLLOUT_EPISODE = 16, 75, 2, 50
+# The tasks whose rollout env also serves the C-engine checks run without torso noise (the
+# C engine has none); the others keep the default 0.1, so walls are also tested under noise.
+ROLLOUT_NOISE = {"antmaze": 0.0, "antpush": 0.0, "antfall": 0.0}
 
 
 class Rollout:
-    """A task's env (episode_length ``ROLLOUT_EPISODE``, so auto-resets happen) with one
-    compiled program: ``run(state, key)`` = ``ROLLOUT_STEPS`` steps of ``ROLLOUT_ENVS``
-    envs under uniform random actions through :class:`envs.VmapAutoReset`, returning the
-    final state and the per-step (torso xyz, goal, done, t, final_obs, obs-is-finite)."""
+    """A task's env (episode_length ``ROLLOUT_EPISODE``, so auto-resets happen; xy_noise
+    ``ROLLOUT_NOISE``) with one compiled step program, ``step(state [N], action [N, A])`` =
+    :class:`envs.VmapAutoReset` on ``ROLLOUT_ENVS`` envs, which every test of the task
+    shares (rollouts, C-engine checks, scripted pushes): compiling a maze's physics is most of
+    a test's time on the CPU, so each task compiles it once. ``run(state, key)`` =
+    ``ROLLOUT_STEPS`` steps under uniform random actions, returning the final state and the
+    per-step (torso xyz, goal, done, t, final_obs, prev_obs, obs-is-finite) as NumPy."""
 
     def __init__(self, name):
         import jax
-        import jax.numpy as jnp
 
         import envs
 
-        self.env = envs.make(name, episode_length=ROLLOUT_EPISODE)
+        self.env = envs.make(
+            name, episode_length=ROLLOUT_EPISODE, xy_noise=ROLLOUT_NOISE.get(name, 0.1)
+        )
         self.wrapped = envs.VmapAutoReset(self.env)
-        env = self.env
+        self._reset, self._step = jax.jit(self.wrapped.reset), jax.jit(self.wrapped.step)
+        self._device = jax.devices()[0]
+        self._cache = None
 
-        def run(state, key):
-            def body(state, k):
-                action = jax.random.uniform(k, (ROLLOUT_ENVS, env.action_size), minval=-1, maxval=1)
-                prev_obs = state.obs
-                state = self.wrapped.step(state, action)
-                record = {
-                    "xyz": state.pipeline_state.qpos[:, :3],
+    def _committed(self, *args):
+        """jit compiles one executable for arrays it returned (committed to the device) and
+        another for arrays built eagerly (``mjx.put_data``, NumPy): commit every input."""
+        import jax
+
+        return jax.device_put(args, self._device)
+
+    def reset(self, keys):
+        return self._reset(*self._committed(keys))
+
+    def step(self, state, action):
+        return self._step(*self._committed(state, action))
+
+    def programs(self) -> int:
+        """Executables compiled so far for ``step`` (the tests keep this at 1)."""
+        return self._step._cache_size()
+
+    def run(self, state, key):
+        import jax
+        import numpy as np
+
+        shape = (ROLLOUT_STEPS, ROLLOUT_ENVS, self.env.action_size)
+        actions = np.asarray(jax.random.uniform(key, shape, minval=-1, maxval=1))
+        records = []
+        for action in actions:
+            prev_obs = state.obs
+            state = self.step(state, action)
+            data = state.pipeline_state
+            records.append(
+                {
+                    "xyz": data.qpos[:, :3],
                     "goal": state.info["goal"],
                     "done": state.done,
                     "t": state.info["t"],
                     "final_obs": state.info["final_obs"],
                     "prev_obs": prev_obs,
-                    "finite": jnp.all(jnp.isfinite(state.obs), axis=-1)
-                    & jnp.all(jnp.isfinite(state.pipeline_state.qvel), axis=-1),
+                    "obs": state.obs,
+                    "qvel": data.qvel,
                 }
-                return state, record
-
-            return jax.lax.scan(body, state, jax.random.split(key, ROLLOUT_STEPS))
-
-        self.reset = jax.jit(self.wrapped.reset)
-        self.run = jax.jit(run)
-        self._cache = None
+            )
+        rec = jax.tree.map(lambda *x: np.stack(x), *jax.device_get(records))
+        rec["finite"] = np.isfinite(rec.pop("obs")).all(-1) & np.isfinite(rec.pop("qvel")).all(-1)
+        return state, rec
 
     def trajectory(self):
-        """``ROLLOUT_CALLS`` consecutive programs from seed 0, concatenated (cached)."""
+        """``ROLLOUT_CALLS`` consecutive runs from seed 0, concatenated (cached)."""
         import jax
         import numpy as np
 
@@ -115,7 +161,7 @@ class Rollout:
             parts = []
             for c in range(ROLLOUT_CALLS):
                 state, rec = self.run(state, jax.random.PRNGKey(100 + c))
-                parts.append(jax.tree.map(np.asarray, rec))
+                parts.append(rec)
             self._cache = (state, jax.tree.map(lambda *x: np.concatenate(x), *parts))
         return self._cache
 

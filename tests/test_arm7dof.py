@@ -199,8 +199,9 @@ def test_one_control_step_agrees_with_the_c_engine(arm, name, rng):
         np.testing.assert_allclose(got_v[:4, 8], want_v[:4, 8], atol=1e-5)
 
 
-def test_reacher_resets_sample_the_goal_and_start_at_rest(arm):
-    a = arm("reacher7dof")
+@pytest.mark.parametrize("name", ["reacher7dof"])  # groups it with the task's other tests
+def test_reacher_resets_sample_the_goal_and_start_at_rest(arm, name):
+    a = arm(name)
     s = many_resets(a)
     goal, obs = np.asarray(s.info["goal"]), np.asarray(s.obs)
     np.testing.assert_allclose(goal.mean(0), [0, 0.25, 0], atol=4 * 0.1 / np.sqrt(2000))
@@ -219,8 +220,9 @@ def test_reacher_resets_sample_the_goal_and_start_at_rest(arm):
     assert np.abs(np.asarray(ev.obs[:, :14])).max() == 0
 
 
-def test_pusher_resets_randomise_object_and_arm_velocity(arm):
-    a = arm("pusher7dof")
+@pytest.mark.parametrize("name", ["pusher7dof"])
+def test_pusher_resets_randomise_object_and_arm_velocity(arm, name):
+    a = arm(name)
     s = many_resets(a)
     obs = np.asarray(s.obs)
     obj, qv = obs[:, 17:20], obs[:, 7:14]

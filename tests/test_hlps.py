@@ -49,7 +49,7 @@ def posterior_last(x, f, amp, ell, noise):
 
 
 @pytest.fixture(scope="session")
-def rollout():
+def agent_rollout():
     """A point env (25-step episodes, success radius 1) driven by an HLPS agent for 60 steps
     of 4 envs through the real auto-reset, recording what the agent saw and did."""
     env = envs.PointEnv(episode_length=EPISODE, success_radius=1.0)
@@ -98,8 +98,8 @@ def rollout():
     }
 
 
-def test_subgoal_is_held_exactly_k_steps_and_relabelled_at_segment_starts(rollout):
-    rec, cfg = rollout["rec"], rollout["agent"].config
+def test_subgoal_is_held_exactly_k_steps_and_relabelled_at_segment_starts(agent_rollout):
+    rec, cfg = agent_rollout["rec"], agent_rollout["agent"].config
     t_in_episode = np.arange(STEPS) % EPISODE
     expected_seg_step = t_in_episode % K  # segments of 10, 10 and 5 (cut by the episode end)
     assert np.array_equal(rec["seg_step"], np.repeat(expected_seg_step[:, None], N, 1))
@@ -116,8 +116,8 @@ def test_subgoal_is_held_exactly_k_steps_and_relabelled_at_segment_starts(rollou
     assert np.all(np.abs(rec["high_action"]) <= cfg.high_action_range)
 
 
-def test_high_level_transitions_sum_the_segment_rewards(rollout):
-    rec, high = rollout["rec"], rollout["buffers"].high
+def test_high_level_transitions_sum_the_segment_rewards(agent_rollout):
+    rec, high = agent_rollout["rec"], agent_rollout["buffers"].high
     ends = [t for t in range(STEPS) if (t % EPISODE) % K == K - 1 or t % EPISODE == EPISODE - 1]
     assert ends == [9, 19, 24, 34, 44, 49, 59]
     assert int(high.size) == len(ends)
@@ -138,8 +138,8 @@ def test_high_level_transitions_sum_the_segment_rewards(rollout):
     )
 
 
-def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(rollout):
-    agent, state, low = rollout["agent"], rollout["state"], rollout["buffers"].low
+def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(agent_rollout):
+    agent, state, low = agent_rollout["agent"], agent_rollout["state"], agent_rollout["buffers"].low
     key, b = jax.random.PRNGKey(11), 64
     batch = jax.device_get(agent.low_batch(state, low, key, b))
     env, start = jax.device_get(replay.sample_indices(low, key, b, window=T))
@@ -168,11 +168,11 @@ def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(rollout):
     assert crossed > 0  # some windows were cut at an episode start
 
 
-def test_representation_loss_matches_a_float64_recomputation_of_its_windows(rollout):
+def test_representation_loss_matches_a_float64_recomputation_of_its_windows(agent_rollout):
     """Eq. objective on triplets (s_i, s_i+1, s_i+k): each z is the posterior over the window
     of T states ending at that state within its episode; triplets crossing an episode end
     weigh 0. Recomputed from the raw buffer in NumPy."""
-    agent, state, low = rollout["agent"], rollout["state"], rollout["buffers"].low
+    agent, state, low = agent_rollout["agent"], agent_rollout["state"], agent_rollout["buffers"].low
     key, b = jax.random.PRNGKey(21), 48
     loss = float(
         agent.representation_loss(state.encoder_params, state.gp, agent.triplets(low, key, b))
@@ -239,8 +239,8 @@ def latent_next(enc, seq, done, amp, ell, noise):
     return posterior_last(x, f, amp, ell, noise), f[-1]
 
 
-def test_rollout_latents_are_the_kalman_filter_of_each_episode(rollout):
-    agent, state, rec = rollout["agent"], rollout["state"], rollout["rec"]
+def test_rollout_latents_are_the_kalman_filter_of_each_episode(agent_rollout):
+    agent, state, rec = agent_rollout["agent"], agent_rollout["state"], agent_rollout["rec"]
     amp, ell, noise = state.gp.positive()
     for first in (0, EPISODE):
         s = rec["state"][first : first + EPISODE]  # [T, N, S]
@@ -272,8 +272,8 @@ def test_online_latent_equals_the_batch_posterior_of_the_prefix_in_1d():
         np.testing.assert_allclose(np.asarray(belief.z_mean)[0], want, rtol=1e-4, atol=1e-5)
 
 
-def test_gp_changes_only_when_a_multiple_of_m_env_steps_is_crossed(rollout):
-    agent, state, buffers = rollout["agent"], rollout["state"], rollout["buffers"]
+def test_gp_changes_only_when_a_multiple_of_m_env_steps_is_crossed(agent_rollout):
+    agent, state, buffers = agent_rollout["agent"], agent_rollout["state"], agent_rollout["buffers"]
     update = jax.jit(lambda s, e: agent.update(s, buffers, jax.random.PRNGKey(5), 2, e))
     m, k = agent.config.gp_every, agent.config.k
     seen = []

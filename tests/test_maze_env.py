@@ -12,20 +12,17 @@ import envs
 from envs import maze as maze_lib
 
 MAZES = ["antmaze", "antmaze_large", "antpush", "antfall", "antfourrooms"]
-_STEPPERS: dict = {}
 
 
-def stepper(name):
-    """(env without noise, jitted env.step) shared by the tests of this file.
+def with_data(state, data):
+    """The batched ``state`` [N] with every env's ``pipeline_state`` set to the unbatched
+    ``data`` (an ``mjx.Data``)."""
+    batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (ROLLOUT_ENVS, *x.shape)), data)
+    return state.replace(pipeline_state=batched)
 
-    The inputs are committed to the device first: jit compiles a separate executable for
-    uncommitted arguments (arrays built eagerly, e.g. by ``reset_eval`` or ``mjx.put_data``)
-    and for committed ones (its own outputs), so stepping a state twice would compile twice."""
-    if name not in _STEPPERS:
-        env = envs.make(name, xy_noise=0.0)
-        jitted, device = jax.jit(env.step), jax.devices()[0]
-        _STEPPERS[name] = (env, lambda s, a: jitted(*jax.device_put((s, a), device)))
-    return _STEPPERS[name]
+
+def start_state(r, seed=0):
+    return r.reset(jax.random.split(jax.random.PRNGKey(seed), ROLLOUT_ENVS))
 
 
 def settled_c_state(env, xy, seed=0, steps=30):
@@ -52,17 +49,18 @@ TORSO_ATOL = {"antmaze": 1e-2, "antpush": 1e-2, "antfall": 3e-2}
 
 
 @pytest.mark.parametrize("name", list(C_CASES))
-def test_one_control_step_agrees_with_the_c_engine(name):
-    env, step = stepper(name)
+def test_one_control_step_agrees_with_the_c_engine(rollout, name):
+    r = rollout(name)  # its env has no torso noise: ROLLOUT_NOISE
+    env = r.env
     d, rng = settled_c_state(env, C_CASES[name])
     action = rng.uniform(-1, 1, 8)
-    state = env.reset_to(jax.random.PRNGKey(0), jnp.zeros(2), env.eval_goal)
-    state = state.replace(pipeline_state=mjx.put_data(env.mj_model, d))
-    out = step(state, jnp.asarray(action, jnp.float32))
+    out = r.step(
+        with_data(start_state(r), mjx.put_data(env.mj_model, d)), np.tile(action, (ROLLOUT_ENVS, 1))
+    )
     d.ctrl[:] = 16 * action
     for _ in range(env.physics.frame_skip):
         mujoco.mj_step(env.mj_model, d)
-    qpos, qvel = np.asarray(out.pipeline_state.qpos), np.asarray(out.pipeline_state.qvel)
+    qpos, qvel = np.asarray(out.pipeline_state.qpos[0]), np.asarray(out.pipeline_state.qvel[0])
     # Stated tolerance (float32 MJX vs float64 C over 10 RK4 frames in contact with walls,
     # blocks and platforms): torso position within 1 cm, every joint/slide within 0.05,
     # velocities within 30 % of their largest magnitude. MJX resolves box contacts with other
@@ -72,31 +70,36 @@ def test_one_control_step_agrees_with_the_c_engine(name):
     np.testing.assert_allclose(qpos, d.qpos, atol=5e-2)
     np.testing.assert_allclose(qvel, d.qvel, atol=0.3 * np.abs(d.qvel).max())
     assert np.abs(qpos - d.qpos).max() > 0  # a real comparison, not the same numbers
+    assert not out.done.any()  # one step of a fresh episode: no auto-reset replaced it
+    assert r.programs() == 1  # the rollouts' program, not a second compile
 
 
-def test_fall_block_drops_into_the_chasm_when_pushed():
-    env, step = stepper("antfall")
-    m = env.mj_model
+@pytest.mark.parametrize("name", ["antfall"])  # groups it with the task's other tests
+def test_fall_block_drops_into_the_chasm_when_pushed(rollout, name):
+    r = rollout(name)
+    m = r.env.mj_model
     iy, iz = (m.jnt_qposadr[m.joint(f"block0_{a}").id] for a in "yz")
     body = m.body("block0").id
-    state = env.reset_eval(jax.random.PRNGKey(0))
-    zero = jnp.zeros(8)
-    push = state.pipeline_state.xfrc_applied.at[body, 1].set(0.2)  # 0.2 N along +y
+    eval_start = r.env.reset_eval(jax.random.PRNGKey(0)).pipeline_state
+    state = with_data(start_state(r), eval_start)
+    zero = np.zeros((ROLLOUT_ENVS, 8))
+    push = state.pipeline_state.xfrc_applied.at[:, body, 1].set(0.2)  # 0.2 N along +y
     state = state.replace(pipeline_state=state.pipeline_state.replace(xfrc_applied=push))
     for _ in range(10):  # scripted push, as the ant would with its torso
-        state = step(state, zero)
+        state = r.step(state, zero)
     free = jnp.zeros_like(push)
     state = state.replace(pipeline_state=state.pipeline_state.replace(xfrc_applied=free))
     for _ in range(10):  # let it fall
-        state = step(state, zero)
+        state = r.step(state, zero)
     qpos = np.asarray(state.pipeline_state.qpos)
-    assert qpos[iy] == pytest.approx(4.0, abs=0.05)  # over the chasm (slide limit)
-    assert qpos[iz] == pytest.approx(-2.0, abs=0.05)  # dropped by the platform height: a bridge
+    np.testing.assert_allclose(qpos[:, iy], 4.0, atol=0.05)  # over the chasm (slide limit)
+    np.testing.assert_allclose(qpos[:, iz], -2.0, atol=0.05)  # dropped by 2: a bridge
     # Without the push the block rests on the platform.
-    rest = env.reset_eval(jax.random.PRNGKey(0))
+    rest = with_data(start_state(r), eval_start)
     for _ in range(5):
-        rest = step(rest, zero)
-    assert abs(float(rest.pipeline_state.qpos[iz])) < 0.02
+        rest = r.step(rest, zero)
+    assert np.abs(np.asarray(rest.pipeline_state.qpos[:, iz])).max() < 0.02
+    assert r.programs() == 1
 
 
 @pytest.mark.parametrize("name", MAZES)
@@ -120,14 +123,16 @@ def test_walls_hold_platforms_carry_and_nothing_is_nan(rollout, name):
     assert moved > 0.05  # the ant really moves (noise and random torques)
 
 
-def test_same_rng_same_trajectory(rollout):
-    r = rollout("antmaze")
-    state0 = r.reset(jax.random.split(jax.random.PRNGKey(0), ROLLOUT_ENVS))
-    # The cached trajectory's first program ran from the same state and key: a rerun repeats it.
+@pytest.mark.parametrize("name", ["antmaze"])
+def test_same_rng_same_trajectory(rollout, name):
+    r = rollout(name)
+    state0 = start_state(r)
+    # The cached trajectory's first run was from the same state and key: a rerun repeats it.
     _, a = r.run(state0, jax.random.PRNGKey(100))
     np.testing.assert_array_equal(a["xyz"], r.trajectory()[1]["xyz"][: a["xyz"].shape[0]])
     _, c = r.run(state0, jax.random.PRNGKey(101))
     assert not np.array_equal(a["xyz"], c["xyz"])
+    assert r.programs() == 1
 
 
 @pytest.mark.parametrize("name", MAZES)
@@ -292,7 +297,7 @@ def test_physics_matmuls_keep_their_precision_whatever_the_global_default():
     """The Ant's physics runs at ``Physics.matmul_precision`` ("highest": exact float32 on
     accelerators, where XLA's default is TF32) even in a program whose default is lower, so
     the networks around it may run fast while the simulation stays faithful."""
-    env = stepper("antmaze")[0]
+    env = envs.make("antmaze")
     assert env.physics.matmul_precision == "highest"
     assert _dot_precisions(env, "default") == {"HIGHEST"}
     assert _dot_precisions(envs.make("antmaze", matmul_precision="default"), "highest") == {

@@ -1,11 +1,13 @@
 """envs.wrappers.VmapAutoReset: every episode end really resamples start and goal."""
 
 import numpy as np
+import pytest
 from conftest import ROLLOUT_ENVS, ROLLOUT_EPISODE
 
 
-def test_auto_reset_resamples_goal_and_start_and_keeps_the_final_obs(rollout):
-    r = rollout("antmaze")
+@pytest.mark.parametrize("name", ["antmaze"])  # groups it with the task's other tests
+def test_auto_reset_resamples_goal_and_start_and_keeps_the_final_obs(rollout, name):
+    r = rollout(name)
     _, rec = r.trajectory()
     done = rec["done"].astype(bool)  # [T, N]
     steps = done.shape[0]
