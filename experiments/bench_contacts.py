@@ -235,10 +235,11 @@ def main(argv=None) -> None:
             variant_options(v)
         except ValueError as e:
             parser.error(f"--variants: {e}")
-    for t in tasks:  # model edits that need a block: refuse before any compile thread starts
+    for t in tasks if any(v in XML_EDITS for v in variants) else ():
+        xml = getattr(envs.make(t), "xml", "")  # refuse block edits before any compile starts
         for v in (v for v in variants if v in XML_EDITS):
             try:
-                variant_model(None, v, getattr(envs.make(t), "xml", ""))
+                variant_model(None, v, xml)
             except ValueError as e:
                 parser.error(f"--tasks {t} --variants {v}: {e}")
     if args.envs < 1 or args.repeats < 1:
