@@ -12,8 +12,15 @@ program, compiled with the others, makes it); its time includes
 writing its output Data, so the ``identity`` row (a program that copies the Data) is the
 floor.
 
+``--profile solve`` also runs each model's listed stages under ``jax.profiler.trace`` and
+sums the device's kernel time by XLA op (the profiler's "XLA Ops" line; on the CPU, the XLA
+client thread's ops), with each profiled program's optimised HLO written beside the JSON:
+which ops a model's extra DOFs make slower.
+
     python -m experiments.bench_stages --envs 64                  # CPU
     python -m experiments.bench_stages --envs 4096 --out $OUT     # GPU
+    python -m experiments.bench_stages --envs 4096 --stages solve --profile solve \
+        --linalg-sizes "" --out $OUT                              # GPU, solve's ops
 """
 
 from __future__ import annotations
@@ -22,7 +29,9 @@ import argparse
 import collections
 import functools
 import re
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -116,6 +125,43 @@ def matvec_program(n: int, batch: int, chain: int = 10):
     return compiled, compile_s, (a, v), library_calls(compiled)
 
 
+def op_times(compiled, data, repeats: int) -> dict[str, dict]:
+    """Device time by XLA op of ``repeats`` calls of ``compiled(data)`` under the profiler:
+    ``{line: {op: {"us": time per call, "count": events per call}}}`` for each timeline of the
+    device planes (``/device:...``; on the CPU, the host's XLA client threads)."""
+    jax.block_until_ready(compiled(data))
+    with tempfile.TemporaryDirectory() as folder:
+        with jax.profiler.trace(folder):
+            for _ in range(repeats):
+                jax.block_until_ready(compiled(data))
+        path = sorted(Path(folder).rglob("*.xplane.pb"))[-1]
+        profile = jax.profiler.ProfileData.from_file(str(path))
+    planes = [p for p in profile.planes if p.name.startswith("/device:")]
+    if not planes:  # CPU: the ops run on the host's XLA client threads
+        planes = [p for p in profile.planes if p.name == "/host:CPU"]
+    lines: dict[str, dict] = {}
+    for plane in planes:
+        for line in plane.lines:
+            if line.name == "python" or line.name.startswith("tf_XLAEigen"):
+                continue
+            ops: dict[str, dict] = collections.defaultdict(lambda: {"us": 0.0, "count": 0.0})
+            for event in line.events:
+                ops[event.name]["us"] += event.duration_ns / 1e3 / repeats
+                ops[event.name]["count"] += 1 / repeats
+            if ops:
+                ranked = sorted(ops.items(), key=lambda kv: -kv[1]["us"])
+                lines[f"{plane.name} {line.name}"] = dict(ranked)
+    return lines
+
+
+def busiest_line(lines: dict[str, dict]) -> str:
+    """The "XLA Ops" timeline if the profile has one, else the one with the most op time."""
+    ops_lines = [k for k in lines if k.endswith("XLA Ops")]
+    if ops_lines:
+        return ops_lines[0]
+    return max(lines, key=lambda k: sum(v["us"] for v in lines[k].values()), default="")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--models", default="ant,antpush,antpush:static_block")
@@ -126,6 +172,9 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
     parser.add_argument("--compile-threads", default="auto")
+    parser.add_argument(
+        "--profile", default="", help="stages to profile by XLA op (comma list; none by default)"
+    )
     args = parser.parse_args(argv)
     try:
         models = [parse_model(s) for s in args.models.split(",") if s]
@@ -137,6 +186,10 @@ def main(argv=None) -> None:
     bad = [s for s in stages if s not in STAGES]
     if bad:
         parser.error(f"--stages {','.join(bad)}: allowed {', '.join(STAGES)}")
+    profiled = [s for s in args.profile.split(",") if s]
+    bad += [s for s in profiled if s not in stages]
+    if bad:
+        parser.error(f"--profile {','.join(bad)}: each must be one of --stages {args.stages}")
     if args.envs < 1 or args.repeats < 1 or any(n < 1 for n in sizes):
         parser.error("--envs, --repeats and the --linalg-sizes must be >= 1")
     benchlib.no_compilation_cache()  # after the checks: a refused command changes nothing
@@ -165,7 +218,7 @@ def main(argv=None) -> None:
     compile_wall_s = time.perf_counter() - start
     print(f"compiled {len(jobs)} programs in {compile_wall_s:.1f} s ({threads} threads)")
     inputs = {name: programs[(name, "forward")][0](built[name][3]) for name in names}
-    rows, linalg = [], []
+    rows, linalg, profiles = [], [], {}
 
     def record():
         return {
@@ -176,6 +229,7 @@ def main(argv=None) -> None:
             },
             "rows": rows,
             "linalg": linalg,
+            "profiles": profiles,
             "compile_wall_s": compile_wall_s,
             "environment": benchlib.environment(),
         }
@@ -192,6 +246,24 @@ def main(argv=None) -> None:
         rows.append(row)
         print(row, flush=True)
         benchlib.write_json("stages", record(), args.out, args.tag)  # partial rows survive
+    for stage in profiled:
+        for name in names:
+            compiled = programs[(name, stage)][0]
+            lines = op_times(compiled, inputs[name], args.repeats)
+            profiles[f"{name} {stage}"] = lines
+            slug = name.replace(":", "-")
+            hlo = Path(args.out or benchlib.RESULTS_DIR) / f"hlo-{slug}-{stage}.txt"
+            hlo.parent.mkdir(parents=True, exist_ok=True)
+            hlo.write_text(compiled.as_text())
+            line = busiest_line(lines)
+            ops = lines.get(line, {})
+            total = sum(v["us"] for v in ops.values())
+            print(f"\n{name} {stage}: {total:.0f} us per call in {line!r}; top ops:")
+            benchlib.print_table(
+                [{"op": k[:60], **v} for k, v in list(ops.items())[:14]],
+                [("op", "op", "s"), ("us", "us/call", ".1f"), ("count", "count", ".1f")],
+            )
+        benchlib.write_json("stages", record(), args.out, args.tag)
     for n in sizes:
         row = {"n": n}
         for kind in ("linalg", "fused", "matvec"):

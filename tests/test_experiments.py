@@ -284,8 +284,26 @@ def test_bench_stages_names_bad_models_and_stages_before_compiling(capsys):
         (["--models", "antpush:nope"], "variant 'nope'; allowed: full"),
         (["--stages", "solve,fly"], "--stages fly: allowed identity, kinematics"),
         (["--linalg-sizes", "0"], "must be >= 1"),
+        (["--stages", "solve", "--profile", "forward"], "--profile forward: each must be one"),
     ):
         with pytest.raises(SystemExit) as err:
             bench_stages.main(argv)
         assert err.value.code == 2 and msg in capsys.readouterr().err
     assert jax.config.jax_enable_compilation_cache  # the run's shared cache is still on
+
+
+def test_bench_stages_profile_sums_op_time_per_call():
+    """``op_times`` reads the profiler's trace back: the ops of a program that has a matmul
+    and a sine, each seen once per call, with positive time."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments import bench_stages
+
+    x = jnp.ones((64, 64))
+    compiled = jax.jit(lambda x: jnp.sin(x @ x)).lower(x).compile()
+    lines = bench_stages.op_times(compiled, x, repeats=3)
+    ops = lines[bench_stages.busiest_line(lines)]
+    dots = [v for k, v in ops.items() if "dot" in k and not k.startswith("end")]
+    assert dots and all(v["us"] > 0 for v in dots)
+    assert any(v["count"] == pytest.approx(1.0) for v in dots)  # one event per call
