@@ -11,6 +11,8 @@ from mujoco import mjx
 from mujoco.mjx._src import forward as _mjx_forward
 from mujoco.mjx._src import smooth as _mjx_smooth
 from mujoco.mjx._src import solver as _mjx_solver
+from mujoco.mjx._src import support as _mjx_support
+from mujoco.mjx._src.types import ConeType, SolverType
 
 from envs import linalg as _linalg
 
@@ -62,6 +64,32 @@ def _cho_solve(*args, **kwargs):
     return _REAL_JAX.scipy.linalg.cho_solve(*args, **kwargs)
 
 
+_MJX_UPDATE_GRADIENT = _mjx_solver._update_gradient
+
+
+def _update_gradient(m, d, ctx):
+    """MJX's Newton gradient step (``solver._update_gradient``) with ``linalg="fused"``: the
+    Hessian ``H = M + Jᵀ diag(D · active) J`` summed over the constraint rows as elementwise
+    code (``[nefc, nv, nv]`` products reduced over rows) instead of a ``dot``, then factored
+    and solved with :mod:`envs.linalg`; ``grad = Ma − qfrc_smooth − qfrc_constraint`` and
+    ``Mgrad = H⁻¹ grad`` as in MJX. MJX's own function for anything else (CG, elliptic cones,
+    sparse mass matrices, other threads)."""
+    if (
+        getattr(_SETTINGS, "linalg", None) != "fused"
+        or m.opt.solver != SolverType.NEWTON
+        or m.opt.cone != ConeType.PYRAMIDAL
+        or _mjx_support.is_sparse(m)
+    ):
+        return _MJX_UPDATE_GRADIENT(m, d, ctx)
+    grad = ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint
+    jac = d._impl.efc_J  # [nefc, nv]
+    weighted = (d._impl.efc_D * ctx.active)[:, None] * jac
+    hessian = d._impl.M + (jac[:, :, None] * weighted[:, None, :]).sum(axis=0)
+    hessian = 0.5 * (hessian + hessian.T)  # as MJX: symmetric for the factor
+    mgrad = _linalg.cho_solve(_linalg.cho_factor(hessian), grad)
+    return ctx.replace(grad=grad, Mgrad=mgrad)
+
+
 _SCIPY = _Delegate(
     _REAL_JAX.scipy,
     linalg=_Delegate(_REAL_JAX.scipy.linalg, cho_factor=_cho_factor, cho_solve=_cho_solve),
@@ -89,6 +117,7 @@ def _mjx_settings(**values):
         _DEPTH[0] += 1
         for module, proxy in _PROXIES.items():
             module.jax = proxy
+        _mjx_solver._update_gradient = _update_gradient
     try:
         yield
     finally:
@@ -99,6 +128,7 @@ def _mjx_settings(**values):
             if _DEPTH[0] == 0:
                 for module in _PROXIES:
                     module.jax = _REAL_JAX
+                _mjx_solver._update_gradient = _MJX_UPDATE_GRADIENT
 
 
 def rk4_unroll(unroll: int):
@@ -122,10 +152,12 @@ def rk4_unroll(unroll: int):
 
 
 def mjx_linalg(linalg: str):
-    """Trace MJX's dense Cholesky factor and solves (mass matrix, Newton Hessian) with
-    ``linalg``: ``"library"`` (MJX's own ``jax.scipy.linalg`` calls: LAPACK, cuSOLVER and
-    cuBLAS kernels) or ``"fused"`` (:mod:`envs.linalg`: the same algorithm as elementwise
-    JAX that XLA fuses; equal up to float32 rounding). Thread-safe like :func:`rk4_unroll`."""
+    """Trace MJX's dense linear algebra (the mass matrix's Cholesky; the Newton solver's
+    Hessian ``M + Jᵀ D J`` and its Cholesky) with ``linalg``: ``"library"`` (MJX's own: a
+    ``dot`` for the Hessian, ``jax.scipy.linalg`` calls, i.e. LAPACK, cuSOLVER and cuBLAS
+    kernels) or ``"fused"`` (the Hessian as an elementwise product summed over constraint
+    rows, :func:`_update_gradient`, and :mod:`envs.linalg`'s Cholesky: code that XLA fuses;
+    equal up to float32 rounding). Thread-safe like :func:`rk4_unroll`."""
     if linalg not in LINALGS:
         raise ValueError(f"linalg {linalg!r}: allowed {LINALGS}")
     return _mjx_settings(linalg=linalg)

@@ -50,8 +50,9 @@ def _library_calls(fn, *args) -> tuple[bool, bool]:
 def test_mjx_traced_with_fused_linalg_makes_no_library_calls():
     """physics_frames(linalg="fused") routes MJX's mass-matrix and Newton factorisations to
     envs.linalg: the traced Ant Push step has no Cholesky or triangular-solve primitive (the
-    LAPACK/cuSOLVER/cuBLAS calls), which MJX's own trace of the same physics has; MJX's
-    modules are left as they were. (The values: the RK4 test in test_maze_env.py.)"""
+    LAPACK/cuSOLVER/cuBLAS calls), which MJX's own trace of the same physics has, and the
+    Newton Hessian is no ``dot`` (two fewer per RK4 stage's solve); MJX's modules are left
+    as they were. (The values: the RK4 test in test_maze_env.py.)"""
     from mujoco.mjx._src import smooth, solver
 
     fused = envs.make("antpush", linalg="fused")
@@ -60,9 +61,13 @@ def test_mjx_traced_with_fused_linalg_makes_no_library_calls():
     assert _library_calls(fused.step, state, action) == (False, False)
     model = mjx.put_model(mujoco.MjModel.from_xml_string(RK4_TOY))
     data = mjx.make_data(model)
+    dots = {}
     for la, calls in (("library", True), ("fused", False)):
         frames = lambda d, la=la: base.physics_frames(model, d, 2, "highest", 1, la)  # noqa: E731
         assert _library_calls(frames, data) == (calls, calls), la
+        dots[la] = str(jax.jit(frames).trace(data).jaxpr).count("dot_general")
+    assert dots["fused"] < dots["library"], dots  # the Hessian's Jᵀ D J: a reduction
     assert smooth.jax is jax and solver.jax is jax
+    assert solver._update_gradient is base._MJX_UPDATE_GRADIENT  # MJX's own again
     with pytest.raises(ValueError, match=r"linalg 'cusolver': allowed \('library', 'fused'\)"):
         envs.make("antmaze", linalg="cusolver")
