@@ -60,9 +60,9 @@ class Physics:
     # copies of the forward pass per physics step instead of four, the same operations (states
     # equal up to float32 rounding, ≤ 5e-7 after a Push control step); MJX uses 3
     rk4_unroll: int = 1
-    # MJX's dense Cholesky of the mass matrix and the Newton Hessian (envs.base.mjx_linalg):
-    # "library" (LAPACK/cuSOLVER/cuBLAS calls, MJX's own) or "fused" (envs.linalg, elementwise
-    # code XLA fuses; equal up to float32 rounding)
+    # MJX's dense linear algebra: the mass matrix's Cholesky, the Newton Hessian M + JᵀDJ and
+    # its Cholesky (envs.base.mjx_linalg): "library" (a dot and LAPACK/cuSOLVER/cuBLAS calls,
+    # MJX's own) or "fused" (elementwise code XLA fuses; equal up to float32 rounding)
     linalg: str = "library"
 
     def __post_init__(self):

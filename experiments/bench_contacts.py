@@ -21,8 +21,9 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 - ``soft_solimp``: every geom's solimp set to the mazes' without blocks (.8, .8, .01)
   instead of (.995, .995, .01): prices the stiffer contacts' solver iterations.
 - ``fused_linalg`` (a physics option): ``linalg="fused"``, MJX's dense Cholesky of the mass
-  matrix and the Newton Hessian as fused elementwise code (``envs.linalg``) instead of
-  LAPACK/cuSOLVER/cuBLAS calls; the block's two DOFs make those matrices 16 x 16.
+  matrix and the Newton Hessian, and the Hessian's ``Jᵀ D J``, as fused elementwise code
+  (``envs.linalg``, ``envs.base``) instead of LAPACK/cuSOLVER/cuBLAS calls and a ``dot``;
+  the block's two DOFs make those matrices 16 x 16.
 - ``nested_slides``: each block's two slide joints on two nested bodies (an outer body of
   1e-9 mass sliding in x, the block sliding in y inside it), one joint per body as in the
   ant's legs: same nq and nv, a tree one level deeper. Prices MJX's grouping of a body with
