@@ -125,10 +125,11 @@ def matvec_program(n: int, batch: int, chain: int = 10):
     return compiled, compile_s, (a, v), library_calls(compiled)
 
 
-def op_times(compiled, data, repeats: int) -> dict[str, dict]:
+def op_times(compiled, data, repeats: int, top: int = 40) -> dict[str, dict]:
     """Device time by XLA op of ``repeats`` calls of ``compiled(data)`` under the profiler:
     ``{line: {op: {"us": time per call, "count": events per call}}}`` for each timeline of the
-    device planes (``/device:...``; on the CPU, the host's XLA client threads)."""
+    device planes (``/device:...``; on the CPU, the host's XLA client threads), the ``top``
+    ops of each line by time."""
     jax.block_until_ready(compiled(data))
     with tempfile.TemporaryDirectory() as folder:
         with jax.profiler.trace(folder):
@@ -149,7 +150,7 @@ def op_times(compiled, data, repeats: int) -> dict[str, dict]:
                 ops[event.name]["us"] += event.duration_ns / 1e3 / repeats
                 ops[event.name]["count"] += 1 / repeats
             if ops:
-                ranked = sorted(ops.items(), key=lambda kv: -kv[1]["us"])
+                ranked = sorted(ops.items(), key=lambda kv: -kv[1]["us"])[:top]
                 lines[f"{plane.name} {line.name}"] = dict(ranked)
     return lines
 
@@ -187,7 +188,7 @@ def main(argv=None) -> None:
     if bad:
         parser.error(f"--stages {','.join(bad)}: allowed {', '.join(STAGES)}")
     profiled = [s for s in args.profile.split(",") if s]
-    bad += [s for s in profiled if s not in stages]
+    bad = [s for s in profiled if s not in stages]
     if bad:
         parser.error(f"--profile {','.join(bad)}: each must be one of --stages {args.stages}")
     if args.envs < 1 or args.repeats < 1 or any(n < 1 for n in sizes):
