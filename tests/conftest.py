@@ -12,6 +12,18 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The suite compiles with LLVM at -O0 (XLA's CPU backend optimisation level 0): XLA's compile
+# is most of the suite's time on 2 cores, and the level leaves the optimised HLO (which ops,
+# fused how) as it is; only the machine code is less tuned. This process, its xdist workers
+# and the subprocesses the tests start inherit it; benchmarks and training keep XLA's level 3.
+# Programs that a test runs for many steps (the 64-env maze rollouts, the point trainer) ask
+# for level 3 back with ``compiler_options=OPTIMISED``: their run time, not their compile,
+# is what counts (the suite: 22:35 at level 3, 21:07 at 0 everywhere, on 2 cores).
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
+OPTIMISED = {"xla_backend_optimization_level": 3}  # XLA's default level, for one program
 
 
 def _run_cache_dir(config) -> Path:
@@ -103,7 +115,10 @@ class Rollout:
             name, episode_length=ROLLOUT_EPISODE, xy_noise=ROLLOUT_NOISE.get(name, 0.1)
         )
         self.wrapped = envs.VmapAutoReset(self.env)
-        self._reset, self._step = jax.jit(self.wrapped.reset), jax.jit(self.wrapped.step)
+        # Run for ROLLOUT_CALLS x ROLLOUT_STEPS steps of ROLLOUT_ENVS envs: machine code at
+        # XLA's level 3 (about 6 x faster at level 0's cost of ~30 s more compile per task).
+        self._reset = jax.jit(self.wrapped.reset, compiler_options=OPTIMISED)
+        self._step = jax.jit(self.wrapped.step, compiler_options=OPTIMISED)
         self._device = jax.devices()[0]
         self._cache = None
 

@@ -58,8 +58,11 @@ print("RESULT" + json.dumps(out))
 COMPARED = ("critic_loss", "actor_loss", "train_return", "updates")
 
 
-def _env(**extra):
-    return {**os.environ, "JAX_PLATFORMS": "cpu", **extra}
+def _env(XLA_FLAGS="", **extra):  # noqa: N803 (the variable's name)
+    """This process's environment on the CPU, with ``XLA_FLAGS`` added to its own (the
+    suite's compile level, conftest.py)."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} {XLA_FLAGS}".strip()
+    return {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags, **extra}
 
 
 def _close(one, two, rtol):

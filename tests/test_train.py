@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import OPTIMISED
 
 import envs
 from hlps_jax import checkpoint, train
@@ -22,7 +23,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 class CountingPoint(envs.PointEnv):
-    """The point task, counting how often ``step`` and ``reset`` are traced."""
+    """The point task, counting how often ``step`` and ``reset`` are traced; its trainer's
+    programs run ≈ 12 k env steps of SAC: compiled at XLA's level 3 (conftest.OPTIMISED)."""
+
+    cpu_compiler_options = OPTIMISED
 
     def __init__(self, **kw):
         super().__init__(**kw)
