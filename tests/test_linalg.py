@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 import scipy.linalg
-from conftest import RK4_TOY
+from conftest import RK4_TOY, ROLLOUT_ENVS
 from mujoco import mjx
 
 import envs
@@ -71,3 +71,41 @@ def test_mjx_traced_with_fused_linalg_makes_no_library_calls():
     assert solver._update_gradient is base._MJX_UPDATE_GRADIENT  # MJX's own again
     with pytest.raises(ValueError, match=r"linalg 'cusolver': allowed \('library', 'fused'\)"):
         envs.make("antmaze", linalg="cusolver")
+
+
+@pytest.mark.parametrize("name", ["antpush"])  # groups it with the task's rollout tests
+def test_fused_newton_step_matches_mjx_on_ant_push_contacts(rollout, name):
+    """linalg="fused"'s Newton step (``envs.base._update_gradient``) at Ant Push's size: on
+    the shared rollout's states (16 DOFs; the feet on the floor, the block on its floor and
+    walls), MJX's solver context built with the fused Hessian ``M + Jᵀ D J`` and Cholesky has
+    the same preconditioned gradient ``Mgrad = H⁻¹ grad`` as MJX's own, to float32 rounding.
+    (Small: the context alone is compiled, not a physics step.)"""
+    from mujoco.mjx._src import solver
+
+    r = rollout(name)
+    state = r.trajectory()[0]  # the rollout's end: an episode boundary, fresh resets
+    action = np.random.default_rng(0).uniform(-1, 1, (ROLLOUT_ENVS, r.env.action_size))
+    for _ in range(5):  # the shared step program: the ant lands and walks into contacts
+        state = r.step(state, action)
+    data = state.pipeline_state  # [ROLLOUT_ENVS] envs
+    # the solver's cold start: the unconstrained acceleration, which the contacts resist
+    model = r.env.mjx_model
+
+    def context(la):
+        def one(d):
+            with jax.default_matmul_precision("highest"), base.mjx_linalg(la):
+                ctx = solver.Context.create(model, d.replace(qacc=d.qacc_smooth))
+            return ctx.grad, ctx.Mgrad, ctx.active
+
+        return jax.device_get(jax.jit(jax.vmap(one))(data))
+
+    grad, mgrad, active = context("library")
+    fused_grad, fused_mgrad, fused_active = context("fused")
+    assert mgrad.shape == (ROLLOUT_ENVS, 16) and active.sum(axis=1).min() >= 4  # in contact
+    np.testing.assert_array_equal(fused_active, active)
+    np.testing.assert_allclose(fused_grad, grad, rtol=1e-5, atol=1e-5)
+    # per env, relative to its largest entry (Mgrad spans orders of magnitude across DOFs)
+    error = np.abs(fused_mgrad - mgrad).max(axis=1) / np.abs(mgrad).max(axis=1)
+    assert error.max() < 1e-4, error
+    assert not np.allclose(mgrad, grad, rtol=0.1)  # a real preconditioner, not the identity
+    assert solver._update_gradient is base._MJX_UPDATE_GRADIENT
