@@ -16,7 +16,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # is most of the suite's time on 2 cores, and the level leaves the optimised HLO (which ops,
 # fused how) as it is; only the machine code is less tuned. This process, its xdist workers
 # and the subprocesses the tests start inherit it; benchmarks and training keep XLA's level 3.
-# Programs that a test runs for many steps (the 64-env maze rollouts, the point trainer) ask
+# Programs that a test runs for many steps (the maze rollouts, the point trainer) ask
 # for level 3 back with ``compiler_options=OPTIMISED``: their run time, not their compile,
 # is what counts (the suite: 22:35 at level 3, 21:07 at 0 everywhere, on 2 cores).
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
@@ -116,7 +116,8 @@ class Rollout:
         )
         self.wrapped = envs.VmapAutoReset(self.env)
         # Run for ROLLOUT_CALLS x ROLLOUT_STEPS steps of ROLLOUT_ENVS envs: machine code at
-        # XLA's level 3 (about 6 x faster at level 0's cost of ~30 s more compile per task).
+        # XLA's level 3 (a 64-env U-maze step: 0.25 s against 2.3 s at level 0, for ≈ 15 s
+        # more compile alone, ≈ 30 s in the suite).
         self._reset = jax.jit(self.wrapped.reset, compiler_options=OPTIMISED)
         self._step = jax.jit(self.wrapped.step, compiler_options=OPTIMISED)
         self._device = jax.devices()[0]

@@ -88,11 +88,11 @@ def test_fused_newton_step_matches_mjx_on_ant_push_contacts(rollout, name):
     for _ in range(5):  # the shared step program: the ant lands and walks into contacts
         state = r.step(state, action)
     data = state.pipeline_state  # [ROLLOUT_ENVS] envs
-    # the solver's cold start: the unconstrained acceleration, which the contacts resist
     model = r.env.mjx_model
 
     def context(la):
         def one(d):
+            # the solver's cold start: the unconstrained acceleration, which contacts resist
             with jax.default_matmul_precision("highest"), base.mjx_linalg(la):
                 ctx = solver.Context.create(model, d.replace(qacc=d.qacc_smooth))
             return ctx.grad, ctx.Mgrad, ctx.active
