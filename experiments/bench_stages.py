@@ -138,20 +138,27 @@ def op_times(compiled, data, repeats: int, top: int = 40) -> dict[str, dict]:
         path = sorted(Path(folder).rglob("*.xplane.pb"))[-1]
         profile = jax.profiler.ProfileData.from_file(str(path))
     planes = [p for p in profile.planes if p.name.startswith("/device:")]
-    if not planes:  # CPU: the ops run on the host's XLA client threads
+    on_host = not planes
+    if on_host:  # CPU: the ops run on the host's XLA client threads
         planes = [p for p in profile.planes if p.name == "/host:CPU"]
-    lines: dict[str, dict] = {}
+    timelines: dict[str, dict] = {}
     for plane in planes:
         for line in plane.lines:
             if line.name == "python" or line.name.startswith("tf_XLAEigen"):
                 continue
-            ops: dict[str, dict] = collections.defaultdict(lambda: {"us": 0.0, "count": 0.0})
+            # On the host, consecutive calls run on whichever client thread is free: one
+            # timeline for all of them, so that an op's count is per call, not per thread.
+            name = f"{plane.name} {'XLA client threads' if on_host else line.name}"
+            ops = timelines.setdefault(
+                name, collections.defaultdict(lambda: {"us": 0.0, "count": 0.0})
+            )
             for event in line.events:
                 ops[event.name]["us"] += event.duration_ns / 1e3 / repeats
                 ops[event.name]["count"] += 1 / repeats
-            if ops:
-                ranked = sorted(ops.items(), key=lambda kv: -kv[1]["us"])[:top]
-                lines[f"{plane.name} {line.name}"] = dict(ranked)
+    lines: dict[str, dict] = {}
+    for name, ops in timelines.items():
+        if ops:
+            lines[name] = dict(sorted(ops.items(), key=lambda kv: -kv[1]["us"])[:top])
     return lines
 
 
