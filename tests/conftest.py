@@ -62,11 +62,11 @@ def pytest_sessionfinish(session):
 SHARED_FIXTURES = ("rollout", "arm", "agent_rollout", "hlps_run", "point_run", "one_host", "hiro")
 
 
-# Tests that share no fixture but take a minute or more (seconds on this 2-core machine, in
-# the suite). xdist hands out groups of several tests first, then single tests in collection
-# order; these go first among the single tests, longest first, so that neither worker is
-# left with a long test when the other has finished (the last measured run ended on
-# `make train` end to end, 75 s after the other worker had stopped).
+# Tests that share no grouped fixture but take 25 s or more (their time in the suite on this
+# 2-core machine). xdist hands out groups of several tests first, then single tests in
+# collection order; these go first among the single tests, longest first, so that neither
+# worker is left with a long test when the other has finished (a measured run ended on
+# `make train` end to end, 74 s after the other worker had stopped; BENCHMARKS.md).
 LONG_SINGLE_TESTS = (
     "test_make_train_end_to_end_runs_hlps_on_ant_push",  # 89 s
     "test_rk4_unroll_changes_the_program_not_the_values",  # 51 s
@@ -83,7 +83,8 @@ def pytest_collection_modifyitems(config, items):
             task = params.get("name", "")
             item.add_marker(pytest.mark.xdist_group(f"{shared[0]}:{task}"))
     rank = {name: i for i, name in enumerate(LONG_SINGLE_TESTS)}
-    items.sort(key=lambda item: rank.get(item.originalname, len(rank)))  # stable: rest as is
+    later = len(rank)  # every other test, in collection order (the sort is stable)
+    items.sort(key=lambda item: rank.get(getattr(item, "originalname", ""), later))
 
 
 @pytest.fixture
