@@ -146,9 +146,10 @@ def op_times(compiled, data, repeats: int, top: int = 40) -> dict[str, dict]:
         for line in plane.lines:
             if line.name == "python" or line.name.startswith("tf_XLAEigen"):
                 continue
-            # On the host, consecutive calls run on whichever client thread is free: one
+            # On the host, consecutive calls run on whichever XLA client thread is free: one
             # timeline for all of them, so that an op's count is per call, not per thread.
-            name = f"{plane.name} {'XLA client threads' if on_host else line.name}"
+            client = on_host and line.name.startswith("tf_XLAPjRtCpuClient")
+            name = f"{plane.name} {'XLA client threads' if client else line.name}"
             ops = timelines.setdefault(
                 name, collections.defaultdict(lambda: {"us": 0.0, "count": 0.0})
             )
