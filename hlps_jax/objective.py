@@ -34,7 +34,9 @@ def _weighted_mean(per_sample, weights):
     return jnp.sum(weights * per_sample) / jnp.maximum(jnp.sum(weights), 1.0)
 
 
-def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6, weights=None) -> jax.Array:
+def hlps_loss(
+    f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6, weights=None, far_cap=None
+) -> jax.Array:
     """The HLPS objective (Eq. objective), a batch mean of
 
     ``(Δf¹ + ε) / (Δfᵏ + ε) · softplus(Δz¹ − Δzᵏ)``
@@ -48,21 +50,35 @@ def hlps_loss(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps: float = 1e-6, weights=None)
     small ε (not in the paper) keeps value and gradient finite when distances are 0: two
     coincident k-step states give the ratio 1 instead of a division by zero.
 
+    Eq. objective has no scale: the ratio is unchanged when f and z grow by a common factor,
+    and ``softplus(c·(Δz¹ − Δzᵏ))`` falls as c grows wherever Δzᵏ > Δz¹, so the loss keeps
+    rewarding a larger latent (the softplus replaces the hinge margin that bounds LESSON's;
+    docs/methods.md measures the growth). ``far_cap`` (not in the paper) bounds it:
+    ``softplus(Δz¹ − min(Δzᵏ, far_cap))`` stops pushing k-step states apart once they are
+    ``far_cap`` apart, and the pull on Δz¹ then shrinks the scale back.
+
     Args:
       f_t, f_t1, f_tk: encoder outputs ``[..., d]`` at s_t, s_{t+1}, s_{t+k}.
       z_t, z_t1, z_tk: latent subgoals ``[..., d]`` at the same states.
       eps: ε ≥ 0 added to both norms of the ratio.
       weights: optional ``[...]`` non-negative sample weights (e.g. 0 for a triplet whose
         s_{t+k} lies in another episode); the loss is then ``Σ w·ℓ / max(Σ w, 1)``.
+      far_cap: optional cap ``> 0`` on Δzᵏ inside the softplus; ``None`` (default): the
+        paper's uncapped objective.
 
     Returns:
       Scalar loss.
     """
+    if far_cap is not None and not far_cap > 0:
+        raise ValueError(f"far_cap must be > 0 or None, got {far_cap}")
     f_t, f_t1, f_tk, z_t, z_t1, z_tk = _check_same_shape(
         f_t=f_t, f_t1=f_t1, f_tk=f_tk, z_t=z_t, z_t1=z_t1, z_tk=z_tk
     )
     ratio = (safe_norm(f_t - f_t1) + eps) / (safe_norm(f_t - f_tk) + eps)
-    margin = safe_norm(z_t - z_t1) - safe_norm(z_t - z_tk)
+    far = safe_norm(z_t - z_tk)
+    if far_cap is not None:
+        far = jnp.minimum(far, far_cap)
+    margin = safe_norm(z_t - z_t1) - far
     return _weighted_mean(ratio * jax.nn.softplus(margin), weights)
 
 

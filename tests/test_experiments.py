@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import figures, paper
+from experiments import figures, latent_scale, paper
 
 
 def test_run_grids_match_the_paper():
@@ -307,3 +307,16 @@ def test_bench_stages_profile_sums_op_time_per_call():
     dots = [v for k, v in ops.items() if "dot" in k and not k.startswith("end")]
     assert dots and all(v["us"] > 0 for v in dots)
     assert any(v["count"] == pytest.approx(1.0) for v in dots)  # one event per call
+
+
+def test_latent_scale_rejects_bad_input_before_any_work(capsys):
+    for argv, message in (
+        (["--caps", "0,-1"], "--caps must be >= 0 (0: uncapped), got 0,-1"),
+        (["--envs", "0"], "--envs must be >= 1, got 0"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            latent_scale.main(argv)
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--length must be < the episode length 100"):
+        latent_scale.random_trajectories("pointmaze", 2, 100)

@@ -387,6 +387,8 @@ def test_config_rejects_windows_longer_than_the_warm_up():
         tiny_config(learning_starts=10).validate()
     with pytest.raises(ValueError, match="hlps.k must be >= 1"):
         with_overrides(tiny_config(), {"hlps": {"k": 0}}).validate()
+    with pytest.raises(ValueError, match="hlps.far_cap must be >= 0, got -1"):
+        with_overrides(tiny_config(), {"hlps": {"far_cap": -1.0}}).validate()
     with pytest.raises(ValueError, match="hlps.k 60 is not shorter than the episode .50 steps"):
         train.Programs(with_overrides(tiny_config(learning_starts=400), {"hlps": {"k": 60}}))
 

@@ -8,13 +8,14 @@ import pytest
 from hlps_jax import objective
 
 
-def hlps_ref(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps=1e-6):
+def hlps_ref(f_t, f_t1, f_tk, z_t, z_t1, z_tk, eps=1e-6, far_cap=np.inf):
     f_t, f_t1, f_tk, z_t, z_t1, z_tk = (
         np.asarray(a, np.float64) for a in (f_t, f_t1, f_tk, z_t, z_t1, z_tk)
     )
     norm = lambda a: np.sqrt(np.sum(a * a, axis=-1))  # noqa: E731
     ratio = (norm(f_t - f_t1) + eps) / (norm(f_t - f_tk) + eps)
-    return np.mean(ratio * np.log1p(np.exp(norm(z_t - z_t1) - norm(z_t - z_tk))))
+    far = np.minimum(norm(z_t - z_tk), far_cap)
+    return np.mean(ratio * np.log1p(np.exp(norm(z_t - z_t1) - far)))
 
 
 def lesson_ref(p_t, p_t1, p_tk, margin=1.0):
@@ -28,6 +29,8 @@ def lesson_ref(p_t, p_t1, p_tk, margin=1.0):
 def test_hlps_loss_matches_numpy(rng, shape):
     args = [rng.normal(scale=2.0, size=shape).astype(np.float32) for _ in range(6)]
     np.testing.assert_allclose(objective.hlps_loss(*args), hlps_ref(*args), rtol=2e-5)
+    capped = objective.hlps_loss(*args, far_cap=1.5)  # some k-step distances above, some below
+    np.testing.assert_allclose(capped, hlps_ref(*args, far_cap=1.5), rtol=2e-5)
 
 
 def test_hlps_loss_hand_computed_value():
@@ -61,6 +64,30 @@ def test_hlps_loss_gradients_pull_neighbours_and_push_k_step_states(rng):
     # Descent moves z_{t+1} towards z_t and z_{t+k} away from it.
     assert np.all(np.sum(np.asarray(g_t1) * np.asarray(z_t1 - z_t), -1) > 0)
     assert np.all(np.sum(np.asarray(g_tk) * np.asarray(z_tk - z_t), -1) < 0)
+
+
+def test_hlps_loss_rewards_a_larger_latent_unless_capped(rng):
+    """Eq. objective has no scale: for triplets whose k-step states are farther apart than
+    their neighbours, scaling f and z up by c lowers the loss without limit (so training grows
+    the latent for as long as it runs); with ``far_cap`` the loss rises again once the k-step
+    distances pass the cap, so the scale settles near it."""
+    f = [rng.normal(size=(16, 2)) for _ in range(3)]
+    z_t = rng.normal(size=(16, 2))
+    z_t1 = z_t + rng.normal(scale=0.1, size=(16, 2))
+    z_tk = z_t + 2.0 * rng.normal(size=(16, 2))
+    args = [jnp.asarray(a, jnp.float32) for a in (*f, z_t, z_t1, z_tk)]
+
+    def scaled(c, cap=None):
+        return objective.hlps_loss(*(c * a for a in args), far_cap=cap)
+
+    slope = jax.grad(scaled)
+    for c in (0.5, 1.0, 10.0, 100.0):
+        assert float(slope(c)) < 0, c  # uncapped: always downhill towards a larger latent
+    assert float(scaled(100.0)) < 1e-3 * float(scaled(1.0))
+    assert float(slope(0.05, 1.0)) < 0  # capped, small latent: still pushed apart
+    assert float(slope(10.0, 1.0)) > 0  # capped, k-step distances ≫ 1: pulled back
+    with pytest.raises(ValueError, match="far_cap must be > 0 or None, got 0"):
+        objective.hlps_loss(*args, far_cap=0)
 
 
 @pytest.mark.parametrize("shape", [(2,), (32, 2), (4, 6, 3)])

@@ -33,6 +33,8 @@ if [ "${LR_SCALE:-1}" != 1 ]; then
   args+=(--hlps.low.actor-lr "$(lr 2e-4)" --hlps.low.critic-lr "$(lr 2e-4)"
          --hlps.encoder-lr "$(lr 1e-4)")
 fi
+# EXTRA: more trainer flags, e.g. EXTRA="--hlps.far-cap 2" (docs/methods.md, the latent's scale)
+if [ -n "${EXTRA:-}" ]; then read -ra extra <<< "$EXTRA"; args+=("${extra[@]}"); fi
 echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
 echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
 # --time-limit ends the run at the last interval boundary that fits (its evaluation done);

@@ -95,7 +95,10 @@ class HLPSConfig:
     agent: ``subgoal_space`` "latent" (learned φ) or "xy" (the true torso x, y: Oracle, HIRO,
     HRAC); ``representation`` "gp" (encoder + latent GP layer) or "deterministic" (encoder
     output as the latent: LESSON, HESS, HLPS-A); ``objective`` "hlps" (Eq. objective) or
-    "triplet" (LESSON's slowness hinge, margin ``triplet_margin``); ``correction`` "hiro"
+    "triplet" (LESSON's slowness hinge, margin ``triplet_margin``); ``far_cap`` > 0 caps the
+    k-step latent distance inside Eq. objective's softplus (0: uncapped, the paper; the paper's
+    objective has no scale and grows the latent for as long as it trains, docs/methods.md);
+    ``correction`` "hiro"
     (HIRO's off-policy relabelling among ``correction_candidates``); ``adjacency_coeff`` > 0
     (HRAC's adjacency network ψ, ``adjacency_*``: its hidden layers, output size, lr, pair
     batch, and the ``adjacency_cells``² grid of rounded x, y cells from ``adjacency_origin``);
@@ -131,6 +134,7 @@ class HLPSConfig:
     representation: str = "gp"
     objective: str = "hlps"
     triplet_margin: float = 1.0
+    far_cap: float = 0.0
     correction: str = "none"
     correction_candidates: int = 10
     adjacency_coeff: float = 0.0
@@ -164,8 +168,9 @@ class HLPSConfig:
             raise ValueError(
                 f"hlps.subgoal_space 'xy' needs hlps.latent_dim 2, got {self.latent_dim}"
             )
-        if not self.adjacency_coeff >= 0:
-            raise ValueError(f"hlps.adjacency_coeff must be >= 0, got {self.adjacency_coeff}")
+        for name in ("adjacency_coeff", "far_cap"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"hlps.{name} must be >= 0, got {getattr(self, name)}")
         for name in (
             "k",
             "gp_every",
@@ -793,15 +798,11 @@ class HLPSAgent:
             "done": replay.gather(sub("done"), env, offs),
         }
 
-    def representation_loss(
-        self, encoder_params, gp: GPParams, batch: dict, encoder_old=None, stability=0.0
-    ) -> jax.Array:
-        """The representation objective on a triplet batch; triplets crossing an episode end
-        weigh 0. ``objective='hlps'``: Eq. objective on (f, z); ``'triplet'``: LESSON's
-        slowness hinge on z (the GP posterior means for HLPS-B, the encoder output for
-        LESSON/HESS/HLPS-A). With ``encoder_old`` (HESS), ``stability ×`` the mean
-        ‖φ(s_i) − φ_old(s_i)‖² over the better-learned half of the batch (per-triplet loss at
-        or below its median: the paper's reading, see docs/methods.md) is added."""
+    def triplet_latents(self, encoder_params, gp: GPParams, batch: dict):
+        """Latents of a :meth:`triplets` batch: ``(z [3, B, d], f [3, B, d], valid [B],
+        states [3, B, S])`` for s_i, s_{i+1}, s_{i+k}. Each z is the batch posterior (Eq.
+        batch) over its window of T states, f the encoder output; ``valid`` is 0 for a triplet
+        that crosses an episode end."""
         cfg = self.config
         t, w = cfg.window, cfg.triplet_window
         states, nxt, done = batch["states"], batch["next"], batch["done"]
@@ -819,8 +820,22 @@ class HLPSAgent:
         target = jnp.stack([head[:, t - 1], nxt[:, 0], nxt[:, 1]])  # [3, B, S]
         z, f = self.window_latent(encoder_params, gp, prefix, flags, target)
         valid = 1.0 - jnp.max(done[:, t - 1 : w - 1], axis=-1, initial=0.0)
+        return z, f, valid, target
+
+    def representation_loss(
+        self, encoder_params, gp: GPParams, batch: dict, encoder_old=None, stability=0.0
+    ) -> jax.Array:
+        """The representation objective on a triplet batch; triplets crossing an episode end
+        weigh 0. ``objective='hlps'``: Eq. objective on (f, z); ``'triplet'``: LESSON's
+        slowness hinge on z (the GP posterior means for HLPS-B, the encoder output for
+        LESSON/HESS/HLPS-A). With ``encoder_old`` (HESS), ``stability ×`` the mean
+        ‖φ(s_i) − φ_old(s_i)‖² over the better-learned half of the batch (per-triplet loss at
+        or below its median: the paper's reading, see docs/methods.md) is added."""
+        cfg = self.config
+        z, f, valid, target = self.triplet_latents(encoder_params, gp, batch)
         if cfg.objective == "hlps":
-            return hlps_loss(f[0], f[1], f[2], z[0], z[1], z[2], weights=valid)
+            cap = cfg.far_cap or None
+            return hlps_loss(f[0], f[1], f[2], z[0], z[1], z[2], weights=valid, far_cap=cap)
         terms = lesson_terms(z[0], z[1], z[2], cfg.triplet_margin)
         loss = jnp.sum(valid * terms) / jnp.maximum(jnp.sum(valid), 1.0)
         if encoder_old is None:
