@@ -12,8 +12,8 @@ neighbours. This experiment measures what that does to the encoder, and what
    agent's; the GP's hyper-parameters stay at their initial values), one compiled program
    per ``--report`` steps;
 3. every ``--report`` steps, medians over 2 000 fresh triplets of the one-step and k-step latent
-   distances ``‖z_i − z_{i+1}‖``, ``‖z_i − z_{i+k}‖`` and of ``‖z_i‖``, printed as a table and
-   written as JSON (``--out``).
+   distances ``‖z_i − z_{i+1}‖``, ``‖z_i − z_{i+k}‖`` and of ``‖z_i‖``, and the R² of z on the
+   torso (x, y), printed as a table and written as JSON (``--out``).
 
 The trajectories are few and fixed, so the encoder sees the same states again and again; in
 a training run the data keep changing. The trend, not the exact numbers, is the point.
@@ -76,10 +76,18 @@ def random_trajectories(task: str, num_envs: int, length: int, seed: int = 0):
 
 
 def latent_distances(agent: HLPSAgent, params, gp, batch) -> dict:
-    """Medians of ``‖z_i − z_{i+1}‖``, ``‖z_i − z_{i+k}‖`` and ``‖z_i‖`` over a triplet batch."""
-    z, _, _, _ = agent.triplet_latents(params, gp, batch)
+    """Medians of ``‖z_i − z_{i+1}‖``, ``‖z_i − z_{i+k}‖`` and ``‖z_i‖`` over a triplet batch,
+    and ``r2``: the R² of a linear fit of z_i on the torso (x, y) = s_i[:2], averaged over the
+    latent's axes (1: z is an affine map of the position; it says whether a bounded scale
+    kept the geometry)."""
+    z, _, _, states = agent.triplet_latents(params, gp, batch)
     norm = lambda a: jnp.median(jnp.linalg.norm(a, axis=-1))  # noqa: E731
-    return {"near": norm(z[0] - z[1]), "far": norm(z[0] - z[2]), "z": norm(z[0])}
+    xy1 = jnp.concatenate([states[0][:, :2], jnp.ones_like(states[0][:, :1])], -1)
+    coef, *_ = jnp.linalg.lstsq(xy1, z[0])
+    residual = jnp.sum(jnp.square(z[0] - xy1 @ coef), 0)
+    total = jnp.sum(jnp.square(z[0] - jnp.mean(z[0], 0)), 0)
+    r2 = jnp.mean(1.0 - residual / jnp.maximum(total, 1e-12))
+    return {"near": norm(z[0] - z[1]), "far": norm(z[0] - z[2]), "z": norm(z[0]), "r2": r2}
 
 
 def train_encoder(buffer, env, far_cap: float, steps: int, report: int, seed: int = 0):
@@ -132,8 +140,8 @@ def main(argv=None) -> dict:
     buffer, env = random_trajectories(args.task, args.envs, args.length)
     print(f"{args.task}: {args.envs} random-action trajectories of {args.length} steps")
     record = {"task": args.task, "envs": args.envs, "length": args.length, "runs": {}}
-    head = ("far_cap", "steps", "|z_i-z_i+1|", "|z_i-z_i+k|", "|z|", "loss")
-    print("{:>8} {:>7} {:>12} {:>12} {:>8} {:>9}".format(*head))
+    head = ("far_cap", "steps", "|z_i-z_i+1|", "|z_i-z_i+k|", "|z|", "R2 xy", "loss")
+    print("{:>8} {:>7} {:>12} {:>12} {:>8} {:>6} {:>9}".format(*head))
     for cap in caps:
         rows = train_encoder(buffer, env, cap, args.steps, args.report)
         record["runs"][str(cap)] = rows
@@ -141,7 +149,7 @@ def main(argv=None) -> dict:
             label = "none" if cap == 0 else f"{cap:g}"
             print(
                 f"{label:>8} {r['steps']:>7} {r['near']:>12.3f} {r['far']:>12.3f} "
-                f"{r['z']:>8.2f} {r['loss']:>9.2e}"
+                f"{r['z']:>8.2f} {r['r2']:>6.2f} {r['loss']:>9.2e}"
             )
     record["seconds"] = round(time.time() - t0, 1)
     record["device"] = jax.devices()[0].device_kind
