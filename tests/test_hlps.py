@@ -352,8 +352,10 @@ def test_two_seed_run_logs_hlps_metrics_and_latents(hlps_run):
             "gp_lengthscale",
             "subgoal_distance",
             "high_alpha",
+            "latent_k_distance",
         ):
             assert np.isfinite(r[key]), (key, r)
+        assert r["latent_k_distance"] > 0
         assert r["high_alpha"] == pytest.approx(0.2)
     with open(run_dir / "metrics.csv") as f:
         header = next(csv.reader(f))

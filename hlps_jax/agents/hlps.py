@@ -1072,6 +1072,11 @@ class HLPSAgent:
                     lambda new, cur: jnp.where(refresh, new, cur), enc, explore.encoder_old
                 )
             )
+        if cfg.learns_encoder:  # the latent's scale (Eq. objective has none), once per step
+            last = jax.tree.map(lambda x: x[-1], trips)
+            z, _, valid, _ = self.triplet_latents(enc, gp, last)
+            far = jnp.linalg.norm(z[0] - z[2], axis=-1)
+            metrics["latent_k_distance"] = jnp.sum(valid * far) / jnp.maximum(jnp.sum(valid), 1)
         amp, ell, noise = gp.positive()
         metrics.update(high_sums)
         metrics.update(
@@ -1112,10 +1117,14 @@ class HLPSAgent:
 
     @property
     def LOG_COLUMNS(self) -> tuple[str, ...]:  # noqa: N802 (the agent interface's name)
-        """``metrics.csv`` columns: the HLPS ones, plus ``relabel_changed`` (HIRO's
+        """``metrics.csv`` columns: the HLPS ones, plus ``latent_k_distance`` (learned
+        subgoal spaces: the mean k-step latent distance ‖z_i − z_{i+k}‖ of the step's last
+        encoder batch, the latent's scale), ``relabel_changed`` (HIRO's
         correction), ``adjacency_loss`` (HRAC), ``explored`` (HESS: fraction of subgoals
         from active exploration)."""
         cfg, extra = self.config, ()
+        if cfg.learns_encoder:
+            extra += ("latent_k_distance",)
         if cfg.correction == "hiro":
             extra += ("relabel_changed",)
         if cfg.adjacency_coeff > 0:
