@@ -33,9 +33,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 import envs
+from experiments import latent_stats
 from hlps_jax import replay
 from hlps_jax.agents.hlps import HLPSAgent, HLPSConfig
 
@@ -77,17 +79,25 @@ def random_trajectories(task: str, num_envs: int, length: int, seed: int = 0):
 
 def latent_distances(agent: HLPSAgent, params, gp, batch) -> dict:
     """Medians of ``‖z_i − z_{i+1}‖``, ``‖z_i − z_{i+k}‖`` and ``‖z_i‖`` over a triplet batch,
-    and ``r2``: the R² of a linear fit of z_i on the torso (x, y) = s_i[:2], averaged over the
-    latent's axes (1: z is an affine map of the position; it says whether a bounded scale
-    kept the geometry)."""
+    and ``z_i`` with its torso (x, y) = s_i[:2] for the R² of :func:`latent_stats.r2_on_xy`."""
     z, _, _, states = agent.triplet_latents(params, gp, batch)
     norm = lambda a: jnp.median(jnp.linalg.norm(a, axis=-1))  # noqa: E731
-    xy1 = jnp.concatenate([states[0][:, :2], jnp.ones_like(states[0][:, :1])], -1)
-    coef, *_ = jnp.linalg.lstsq(xy1, z[0])
-    residual = jnp.sum(jnp.square(z[0] - xy1 @ coef), 0)
-    total = jnp.sum(jnp.square(z[0] - jnp.mean(z[0], 0)), 0)
-    r2 = jnp.mean(1.0 - residual / jnp.maximum(total, 1e-12))
-    return {"near": norm(z[0] - z[1]), "far": norm(z[0] - z[2]), "z": norm(z[0]), "r2": r2}
+    return {
+        "near": norm(z[0] - z[1]),
+        "far": norm(z[0] - z[2]),
+        "z": norm(z[0]),
+        "points": (z[0], states[0][:, :2]),
+    }
+
+
+def _row(steps: int, dist: dict, loss: float) -> dict:
+    """One table row: the medians, and ``r2`` (the mean over the latent's axes of the R² of z
+    on the torso x, y; 1: z is an affine map of the position, so a bounded scale kept the
+    geometry)."""
+    dist = jax.device_get(dist)
+    z, xy = dist.pop("points")
+    r2 = float(np.mean(latent_stats.r2_on_xy(z, xy)))
+    return {"steps": steps, **{k: float(v) for k, v in dist.items()}, "r2": r2, "loss": loss}
 
 
 def train_encoder(buffer, env, far_cap: float, steps: int, report: int, seed: int = 0):
@@ -111,13 +121,12 @@ def train_encoder(buffer, env, far_cap: float, steps: int, report: int, seed: in
         (params, opt), losses = jax.lax.scan(body, (params, opt), jax.random.split(key, report))
         return params, opt, jnp.mean(losses), latent_distances(agent, params, gp, probe)
 
-    start = {k: float(v) for k, v in latent_distances(agent, params, gp, probe).items()}
-    rows = [{"steps": 0, **start, "loss": float("nan")}]
+    rows = [_row(0, latent_distances(agent, params, gp, probe), float("nan"))]
     opt = tx.init(params)
     for i in range(steps // report):
         params, opt, loss, dist = chunk(params, opt, jax.random.PRNGKey(seed * 7919 + i))
-        rows.append({"steps": (i + 1) * report, **jax.device_get(dist), "loss": float(loss)})
-    return [{k: float(v) if k != "steps" else v for k, v in r.items()} for r in rows]
+        rows.append(_row((i + 1) * report, dist, float(loss)))
+    return rows
 
 
 def main(argv=None) -> dict:
@@ -130,14 +139,22 @@ def main(argv=None) -> dict:
     p.add_argument("--caps", default="0,5", help="far_cap values, 0 = uncapped (the paper)")
     p.add_argument("--out", type=Path, default=None, help="JSON file for the rows")
     args = p.parse_args(argv)
-    caps = [float(c) for c in args.caps.split(",")]
+    try:
+        caps = [float(c) for c in args.caps.split(",")]
+    except ValueError:
+        caps = [-1.0]
     for name in ("envs", "length", "steps", "report"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    if any(c < 0 for c in caps):
-        p.error(f"--caps must be >= 0 (0: uncapped), got {args.caps}")
+    if args.report > args.steps:
+        p.error(f"--report {args.report} must be <= --steps {args.steps}")
+    if not all(c >= 0 for c in caps):
+        p.error(f"--caps must be comma-separated numbers >= 0 (0: uncapped), got {args.caps}")
     t0 = time.time()
-    buffer, env = random_trajectories(args.task, args.envs, args.length)
+    try:
+        buffer, env = random_trajectories(args.task, args.envs, args.length)
+    except ValueError as e:  # an unknown task (envs.make lists the valid ones), --length
+        p.error(str(e))
     print(f"{args.task}: {args.envs} random-action trajectories of {args.length} steps")
     record = {"task": args.task, "envs": args.envs, "length": args.length, "runs": {}}
     head = ("far_cap", "steps", "|z_i-z_i+1|", "|z_i-z_i+k|", "|z|", "R2 xy", "loss")

@@ -53,18 +53,24 @@ def load(source: Path) -> list[tuple[int, int, dict[str, np.ndarray]]]:
     return sorted(out, key=lambda r: (r[0], r[1]))
 
 
+def r2_on_xy(z: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """R² ``[d]`` of a linear fit of each latent axis of ``z [..., d]`` on ``xy [..., 2]``
+    (1: that axis is an affine map of the position; a constant axis, a collapse, gets 0)."""
+    flat_z = np.asarray(z, np.float64).reshape(-1, z.shape[-1])
+    design = np.c_[np.asarray(xy, np.float64).reshape(-1, 2), np.ones(len(flat_z))]
+    coef, *_ = np.linalg.lstsq(design, flat_z, rcond=None)
+    resid = ((flat_z - design @ coef) ** 2).sum(0)
+    total = ((flat_z - flat_z.mean(0)) ** 2).sum(0)
+    return np.where(total > 1e-12, 1.0 - resid / np.maximum(total, 1e-12), 0.0)
+
+
 def stats(arrays: dict[str, np.ndarray], goal: np.ndarray | None) -> dict[str, float]:
     """Diagnostics of one evaluation: ``z``, ``subgoal``, ``xy`` are ``[T, 2E, 2]``."""
     z, g, xy = arrays["z"], arrays["subgoal"], arrays["xy"]
     e = xy.shape[1] // 2
     walk = np.linalg.norm(xy - xy[:1], axis=-1)  # [T, 2E]
     flat_z = z.reshape(-1, z.shape[-1])
-    design = np.c_[xy.reshape(-1, 2), np.ones(len(flat_z))]
-    coef, *_ = np.linalg.lstsq(design, flat_z, rcond=None)
-    resid = ((flat_z - design @ coef) ** 2).sum(0)
-    total = ((flat_z - flat_z.mean(0)) ** 2).sum(0)
-    # a constant latent axis (collapse) explains nothing: R² 0
-    r2 = np.where(total > 1e-12, 1.0 - resid / np.maximum(total, 1e-12), 0.0)
+    r2 = r2_on_xy(z, xy)
     row = {
         "walk_fixed": float(walk[:, :e].max()),
         "walk_random": float(walk[:, e:].max()),

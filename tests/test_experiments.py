@@ -311,12 +311,14 @@ def test_bench_stages_profile_sums_op_time_per_call():
 
 def test_latent_scale_rejects_bad_input_before_any_work(capsys):
     for argv, message in (
-        (["--caps", "0,-1"], "--caps must be >= 0 (0: uncapped), got 0,-1"),
+        (["--caps", "0,-1"], "--caps must be comma-separated numbers >= 0 (0: uncapped), got"),
+        (["--caps", "two"], "--caps must be comma-separated numbers >= 0 (0: uncapped), got two"),
         (["--envs", "0"], "--envs must be >= 1, got 0"),
+        (["--report", "500", "--steps", "100"], "--report 500 must be <= --steps 100"),
+        (["--task", "antmase"], "unknown task 'antmase'; valid tasks: antmaze"),
+        (["--task", "pointmaze", "--length", "100"], "--length must be < the episode length 100"),
     ):
         with pytest.raises(SystemExit) as exit_info:
             latent_scale.main(argv)
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
-    with pytest.raises(ValueError, match="--length must be < the episode length 100"):
-        latent_scale.random_trajectories("pointmaze", 2, 100)
