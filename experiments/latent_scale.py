@@ -13,7 +13,9 @@ neighbours. This experiment measures what that does to the encoder, and what
    per ``--report`` steps;
 3. every ``--report`` steps, medians over 2 000 fresh triplets of the one-step and k-step latent
    distances ``‖z_i − z_{i+1}‖``, ``‖z_i − z_{i+k}‖`` and of ``‖z_i‖``, and the R² of z on the
-   torso (x, y), printed as a table and written as JSON (``--out``).
+   torso (x, y), and the drift: how far the latent of the same states moved since the
+   previous row (a subgoal stored then is that far off the current frame; the case for
+   ``--hlps.rebase-subgoals``), printed as a table and written as JSON (``--out``).
 
 The trajectories are few and fixed, so the encoder sees the same states again and again; in
 a training run the data keep changing. The trend, not the exact numbers, is the point.
@@ -90,18 +92,27 @@ def latent_distances(agent: HLPSAgent, params, gp, batch) -> dict:
     }
 
 
-def _row(steps: int, dist: dict, loss: float) -> dict:
-    """One table row: the medians, and ``r2`` (the mean over the latent's axes of the R² of z
-    on the torso x, y; 1: z is an affine map of the position, so a bounded scale kept the
-    geometry)."""
+def _row(steps: int, dist: dict, loss: float, z_before=None) -> dict:
+    """One table row: the medians; ``r2`` (the mean over the latent's axes of the R² of z on
+    the torso x, y; 1: z is an affine map of the position, so a bounded scale kept the
+    geometry); ``drift``, the median ‖z_now(s_i) − z_before(s_i)‖ over the probe states since
+    the previous row (how far a subgoal stored one report earlier has moved off its frame;
+    NaN in the first row). The row's ``z`` array comes back as ``points`` for the next one."""
     dist = jax.device_get(dist)
     z, xy = dist.pop("points")
     r2 = float(np.mean(latent_stats.r2_on_xy(z, xy)))
-    return {"steps": steps, **{k: float(v) for k, v in dist.items()}, "r2": r2, "loss": loss}
+    drift = (
+        float("nan")
+        if z_before is None
+        else float(np.median(np.linalg.norm(z - z_before, axis=-1)))
+    )
+    row = {"steps": steps, **{k: float(v) for k, v in dist.items()}, "r2": r2, "loss": loss}
+    return {**row, "drift": drift}, z
 
 
 def train_encoder(buffer, env, far_cap: float, steps: int, report: int, seed: int = 0):
-    """Rows ``{steps, near, far, z, loss}`` every ``report`` encoder steps (and at 0)."""
+    """Rows ``{steps, near, far, z, r2, loss, drift}`` every ``report`` encoder steps (and
+    at 0)."""
     cfg = HLPSConfig(far_cap=far_cap)
     agent = HLPSAgent.for_env(cfg, env)
     state = agent.create(jax.random.PRNGKey(seed))
@@ -121,11 +132,13 @@ def train_encoder(buffer, env, far_cap: float, steps: int, report: int, seed: in
         (params, opt), losses = jax.lax.scan(body, (params, opt), jax.random.split(key, report))
         return params, opt, jnp.mean(losses), latent_distances(agent, params, gp, probe)
 
-    rows = [_row(0, latent_distances(agent, params, gp, probe), float("nan"))]
+    row, z = _row(0, latent_distances(agent, params, gp, probe), float("nan"))
+    rows = [row]
     opt = tx.init(params)
     for i in range(steps // report):
         params, opt, loss, dist = chunk(params, opt, jax.random.PRNGKey(seed * 7919 + i))
-        rows.append(_row((i + 1) * report, dist, float(loss)))
+        row, z = _row((i + 1) * report, dist, float(loss), z)
+        rows.append(row)
     return rows
 
 
@@ -157,8 +170,8 @@ def main(argv=None) -> dict:
         p.error(str(e))
     print(f"{args.task}: {args.envs} random-action trajectories of {args.length} steps")
     record = {"task": args.task, "envs": args.envs, "length": args.length, "runs": {}}
-    head = ("far_cap", "steps", "|z_i-z_i+1|", "|z_i-z_i+k|", "|z|", "R2 xy", "loss")
-    print("{:>8} {:>7} {:>12} {:>12} {:>8} {:>6} {:>9}".format(*head))
+    head = ("far_cap", "steps", "|z_i-z_i+1|", "|z_i-z_i+k|", "|z|", "R2 xy", "drift", "loss")
+    print("{:>8} {:>7} {:>12} {:>12} {:>8} {:>6} {:>8} {:>9}".format(*head))
     for cap in caps:
         rows = train_encoder(buffer, env, cap, args.steps, args.report)
         record["runs"][str(cap)] = rows
@@ -166,7 +179,7 @@ def main(argv=None) -> dict:
             label = "none" if cap == 0 else f"{cap:g}"
             print(
                 f"{label:>8} {r['steps']:>7} {r['near']:>12.3f} {r['far']:>12.3f} "
-                f"{r['z']:>8.2f} {r['r2']:>6.2f} {r['loss']:>9.2e}"
+                f"{r['z']:>8.2f} {r['r2']:>6.2f} {r['drift']:>8.2f} {r['loss']:>9.2e}"
             )
     record["seconds"] = round(time.time() - t0, 1)
     record["device"] = jax.devices()[0].device_kind

@@ -58,6 +58,8 @@ def low_items(states, actions, done, subgoal=None, z_next=None, seg_end=None):
         discount=jnp.ones((n, length)),
         z_next=jnp.zeros((n, length, d)) if z_next is None else jnp.asarray(z_next),
         seg_end=jnp.zeros((n, length)) if seg_end is None else jnp.asarray(seg_end),
+        high_action=jnp.zeros((n, length, d)),
+        seg_offset=jnp.zeros((n, length), jnp.int32),
     )
 
 

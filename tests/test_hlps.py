@@ -168,6 +168,60 @@ def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(agent_rol
     assert crossed > 0  # some windows were cut at an episode start
 
 
+def test_rebased_subgoal_is_the_stored_action_on_the_current_window_latent(agent_rollout):
+    """``rebase_subgoals``: the low level's g is rebuilt at sample time as clip(z(s_seg) + a):
+    z(s_seg) the float64 window posterior of the segment's first state (its predecessors
+    within the episode), a the stored high-level action; the reward compares z(s_{t+1}) with
+    that g. Recomputed from the raw buffer and the recorded segment steps."""
+    state, low, rec = agent_rollout["state"], agent_rollout["buffers"].low, agent_rollout["rec"]
+    env_ = envs.PointEnv(episode_length=EPISODE, success_radius=1.0)
+    agent = HLPSAgent.for_env(
+        small_config(rebase_subgoals=True), env_, batch_size=32, random_steps=0
+    )
+    data = jax.tree.map(np.asarray, low.data)
+    assert int(low.size) == STEPS and int(low.head) == STEPS  # not wrapped: column = step
+    np.testing.assert_array_equal(data.seg_offset[:, :STEPS], rec["seg_step"].T)
+    np.testing.assert_array_equal(
+        data.high_action[:, :STEPS], rec["high_action"].transpose(1, 0, 2)
+    )
+    key, b, span = jax.random.PRNGKey(12), 64, T + K - 1
+    batch = jax.device_get(agent.low_batch(state, low, key, b))
+    env, start = jax.device_get(replay.sample_indices(low, key, b, window=span))
+    amp, ell, noise = (float(v) for v in state.gp.positive())
+
+    def window_z(e, stop, prefix_cols, target):
+        """Posterior at ``target`` over the prefix states kept: walking back, a state stays
+        while no step from it to ``stop`` (exclusive) ended an episode."""
+        window = [target]
+        for c in prefix_cols[::-1]:
+            if data.done[e, c:stop].any():
+                break
+            window.insert(0, data.state[e, c])
+        x = np.stack(window).astype(np.float64)
+        f = np.asarray(agent.encode(state.encoder_params, jnp.asarray(x, jnp.float32)), np.float64)
+        return posterior_last(x, f, amp, ell, noise), len(window)
+
+    cut, moved = 0, 0
+    for i in range(b):
+        e, col = env[i], start[i] + span - 1
+        first = col - data.seg_offset[e, col]
+        assert first >= T - 1 and first > col - K
+        assert not data.done[e, first:col].any()  # a segment never spans an episode end
+        z_first, n = window_z(e, first, np.arange(first - T + 1, first), data.state[e, first])
+        cut += n < T
+        g = np.clip(z_first + data.high_action[e, col], -200.0, 200.0)
+        z_next, _ = window_z(e, col, np.arange(col - T + 2, col + 1), data.next_state[e, col])
+        np.testing.assert_allclose(batch.obs[i, -2:], g, rtol=2e-4, atol=2e-5)
+        np.testing.assert_allclose(batch.next_obs[i, -2:], g, rtol=2e-4, atol=2e-5)
+        np.testing.assert_array_equal(batch.obs[i, :-2], data.state[e, col])
+        np.testing.assert_allclose(
+            batch.reward[i], -np.linalg.norm(z_next - g), rtol=2e-4, atol=2e-5
+        )
+        moved += not np.allclose(g, data.subgoal[e, col], atol=1e-3)
+    assert cut > 0  # some segments started an episode, so their window was cut
+    assert moved > 0  # the Kalman base of collection time differs from the window latent
+
+
 def test_representation_loss_matches_a_float64_recomputation_of_its_windows(agent_rollout):
     """Eq. objective on triplets (s_i, s_i+1, s_i+k): each z is the posterior over the window
     of T states ending at that state within its episode; triplets crossing an episode end
@@ -353,9 +407,11 @@ def test_two_seed_run_logs_hlps_metrics_and_latents(hlps_run):
             "subgoal_distance",
             "high_alpha",
             "latent_k_distance",
+            "subgoal_drift",
         ):
             assert np.isfinite(r[key]), (key, r)
         assert r["latent_k_distance"] > 0
+        assert r["subgoal_drift"] > 0  # the stored Kalman-based g is not the window-based one
         assert r["high_alpha"] == pytest.approx(0.2)
     with open(run_dir / "metrics.csv") as f:
         header = next(csv.reader(f))
@@ -391,6 +447,10 @@ def test_config_rejects_windows_longer_than_the_warm_up():
         with_overrides(tiny_config(), {"hlps": {"k": 0}}).validate()
     with pytest.raises(ValueError, match="hlps.far_cap must be >= 0, got -1"):
         with_overrides(tiny_config(), {"hlps": {"far_cap": -1.0}}).validate()
+    with pytest.raises(ValueError, match="hlps.rebase_subgoals needs a learned subgoal space"):
+        with_overrides(
+            tiny_config(), {"hlps": {"rebase_subgoals": True, "relabel_latents": False}}
+        ).validate()
     with pytest.raises(ValueError, match="hlps.k 60 is not shorter than the episode .50 steps"):
         train.Programs(with_overrides(tiny_config(learning_starts=400), {"hlps": {"k": 60}}))
 

@@ -82,7 +82,12 @@ class HLPSConfig:
     150 000 (official: 300 episodes), ``high_buffer_size`` 10⁵ segment transitions per seed
     (every segment of a 5 M-step run at k = 50; the official 10⁶ is never reached).
     ``relabel_latents``: intrinsic rewards from the current φ at sample time (False: the
-    Kalman latents stored at collection time, as the official code). ``terminal_on_success``:
+    Kalman latents stored at collection time, as the official code). ``rebase_subgoals``
+    (not in the paper, off by default): at sample time the low level's subgoal is rebuilt in
+    the current latent frame, ``g = clip(z(s_seg) + a, ±subgoal_range)`` with ``z(s_seg)`` the
+    window latent of the segment's first state under the current φ and ``a`` the stored
+    high-level action, instead of the absolute ``g`` set at collection time in an older
+    frame (docs/methods.md). ``terminal_on_success``:
     the high-level reward sums env rewards until the first success in the segment and the
     transition does not bootstrap past it (official code); False: plain sum, always
     bootstrap. ``high``/``low``: the two SAC learners (lr 2e-4, τ 0.005, γ 0.99, 3×256; the
@@ -126,6 +131,7 @@ class HLPSConfig:
     high_random_steps: int = 150_000
     high_buffer_size: int = 100_000
     relabel_latents: bool = True
+    rebase_subgoals: bool = False
     terminal_on_success: bool = True
     high: SACConfig = SACConfig(learn_alpha=False, init_alpha=0.2)
     low: SACConfig = SACConfig(reward_scale=0.1)
@@ -164,6 +170,12 @@ class HLPSConfig:
                 raise ValueError(
                     f"hlps.{name} {getattr(self, name)!r} is not one of: {', '.join(allowed)}"
                 )
+        if self.rebase_subgoals and not (self.learns_encoder and self.relabel_latents):
+            raise ValueError(
+                "hlps.rebase_subgoals needs a learned subgoal space (hlps.subgoal_space "
+                "'latent') and hlps.relabel_latents true (rewards from the current φ), got "
+                f"subgoal_space {self.subgoal_space!r}, relabel_latents {self.relabel_latents}"
+            )
         if self.subgoal_space == "xy" and self.latent_dim != 2:
             raise ValueError(
                 f"hlps.subgoal_space 'xy' needs hlps.latent_dim 2, got {self.latent_dim}"
@@ -342,6 +354,8 @@ class LowItem:
     discount: jax.Array  # [] 1 − terminal
     z_next: jax.Array  # [d] the Kalman latent of s_{t+1} at collection time
     seg_end: jax.Array  # [] 1 where a segment ended with this step
+    high_action: jax.Array  # [d] the relative subgoal a that set g_t (g_t = clip(z + a))
+    seg_offset: jax.Array  # [] int32: steps from the segment's first step to this one
 
 
 @struct.dataclass
@@ -703,6 +717,8 @@ class HLPSAgent:
             discount=1.0 - terminal,
             z_next=belief.z_mean,
             seg_end=seg_end.astype(jnp.float32),
+            high_action=carry.high_action,
+            seg_offset=carry.seg_step,
         )
         # A new episode restarts the filter at its first state.
         s_first = self.state_of(next_state.obs)
@@ -762,26 +778,61 @@ class HLPSAgent:
     def low_batch(self, state: HLPSState, buffer: replay.ReplayState, key, size: int) -> Transition:
         """``size`` low-level transitions
         ``([s_t, g_t], a_t, −‖z(s_{t+1}) − g_t‖, [s_{t+1}, g_t])``; z from
-        :meth:`window_latent` with the current φ (or the stored Kalman latent)."""
-        t = self.config.window
-        env, start = replay.sample_indices(buffer, key, size, window=t)
-        items = replay.gather(buffer, env, start[:, None] + jnp.arange(t))  # [B, T, ...]
+        :meth:`window_latent` with the current φ (or the stored Kalman latent). With
+        ``rebase_subgoals``, ``g_t`` is :meth:`rebased_subgoal` (else the stored one)."""
+        cfg, t = self.config, self.config.window
+        # Rebasing reaches back to the segment's first step (≤ k − 1 earlier) and its window.
+        span = t + cfg.k - 1 if cfg.rebase_subgoals else t
+        env, start = replay.sample_indices(buffer, key, size, window=span)
+        items = replay.gather(buffer, env, start[:, None] + jnp.arange(span - t, span))
         last = jax.tree.map(lambda x: x[:, -1], items)
-        if self.config.relabel_latents:
+        if cfg.relabel_latents:
             flags = jnp.concatenate([items.done[:, 1:-1], jnp.zeros((size, min(1, t - 1)))], -1)
             z_next, _ = self.window_latent(
                 state.encoder_params, state.gp, items.state[:, 1:], flags, last.next_state
             )
         else:
             z_next = last.z_next
-        reward = -safe_norm(z_next - last.subgoal)
+        if cfg.rebase_subgoals:
+            subgoal = self.rebased_subgoal(state, buffer, env, start + span - 1, last)
+        else:
+            subgoal = last.subgoal
+        reward = -safe_norm(z_next - subgoal)
         return Transition(
-            obs=jnp.concatenate([last.state, last.subgoal], -1),
+            obs=jnp.concatenate([last.state, subgoal], -1),
             action=last.action,
             reward=reward,
-            next_obs=jnp.concatenate([last.next_state, last.subgoal], -1),
+            next_obs=jnp.concatenate([last.next_state, subgoal], -1),
             discount=last.discount,
         )
+
+    def rebased_subgoal(
+        self, state: HLPSState, buffer: replay.ReplayState, env, offset, item: LowItem
+    ) -> jax.Array:
+        """The subgoal of stored steps rebuilt in the current latent frame:
+        ``clip(z(s_seg) + a, ±subgoal_range)`` with ``a = item.high_action`` and ``z(s_seg)``
+        the window latent (:meth:`window_latent`, current φ) of the segment's first state,
+        ``item.seg_offset`` steps before the step at ``(env [B], offset [B])``. The caller
+        guarantees that the T − 1 steps before that state are still stored
+        (``offset ≥ T + k − 2``).
+
+        Why: ``g`` is stored as an absolute latent, so once φ has moved (and under Eq.
+        objective it keeps growing, docs/methods.md) an old transition's reward compares the
+        current ``z(s_{t+1})`` with a point of an older frame. Any fixed ``g`` over a segment is
+        a valid goal for the goal-conditioned low level, so relabelling it is off-policy-safe.
+
+        Returns ``[B, d]``."""
+        t = self.config.window
+        seg_first = offset - item.seg_offset  # [B]
+        cols = seg_first[:, None] + jnp.arange(-t + 1, 1)  # [B, T]
+        sub = lambda field: buffer.replace(data=getattr(buffer.data, field))  # noqa: E731
+        states = replay.gather(sub("state"), env, cols)
+        flags = replay.gather(sub("done"), env, cols[:, :-1])  # episode ended after step j
+        z_first, _ = self.window_latent(
+            state.encoder_params, state.gp, states[:, :-1], flags, states[:, -1]
+        )
+        r = self.config.subgoal_range
+        return jnp.clip(z_first + item.high_action, -r, r)
 
     def triplets(self, buffer: replay.ReplayState, key, size: int) -> dict:
         """``size`` triplets (s_i, s_{i+1}, s_{i+k}) with the window states each latent needs:
@@ -1077,6 +1128,17 @@ class HLPSAgent:
             z, _, valid, _ = self.triplet_latents(enc, gp, last)
             far = jnp.linalg.norm(z[0] - z[2], axis=-1)
             metrics["latent_k_distance"] = jnp.sum(valid * far) / jnp.maximum(jnp.sum(valid), 1)
+        if cfg.learns_encoder and cfg.relabel_latents:  # how far stored subgoals lag φ
+            span = cfg.window + cfg.k - 1
+            env, start = replay.sample_indices(
+                buffers.low, jax.random.fold_in(k_extra, 1), b, window=span
+            )
+            offset = start + span - 1
+            item = jax.tree.map(lambda x: x[:, 0], replay.gather(buffers.low, env, offset[:, None]))
+            rebased = self.rebased_subgoal(
+                state.replace(encoder_params=enc, gp=gp), buffers.low, env, offset, item
+            )
+            metrics["subgoal_drift"] = jnp.mean(safe_norm(rebased - item.subgoal))
         amp, ell, noise = gp.positive()
         metrics.update(high_sums)
         metrics.update(
@@ -1119,12 +1181,17 @@ class HLPSAgent:
     def LOG_COLUMNS(self) -> tuple[str, ...]:  # noqa: N802 (the agent interface's name)
         """``metrics.csv`` columns: the HLPS ones, plus ``latent_k_distance`` (learned
         subgoal spaces: the mean k-step latent distance ‖z_i − z_{i+k}‖ of the step's last
-        encoder batch, the latent's scale), ``relabel_changed`` (HIRO's
+        encoder batch, the latent's scale), ``subgoal_drift`` (learned subgoal spaces with
+        ``relabel_latents``: mean ‖g_rebased − g_stored‖ over one low-level batch of stored
+        steps, :meth:`rebased_subgoal` under the step's final φ; it includes the gap between
+        the Kalman base of collection time and the window latent), ``relabel_changed`` (HIRO's
         correction), ``adjacency_loss`` (HRAC), ``explored`` (HESS: fraction of subgoals
         from active exploration)."""
         cfg, extra = self.config, ()
         if cfg.learns_encoder:
             extra += ("latent_k_distance",)
+        if cfg.learns_encoder and cfg.relabel_latents:
+            extra += ("subgoal_drift",)
         if cfg.correction == "hiro":
             extra += ("relabel_changed",)
         if cfg.adjacency_coeff > 0:
