@@ -58,7 +58,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     fn = train.make_train(config)
     header = (
-        f"{'env_steps':>9} {'eval_goal':>9} {'random':>7} {'repr':>7} {'|z-g|':>7} {'steps/s':>8}"
+        f"{'env_steps':>9} {'eval_goal':>9} {'random':>7} {'repr':>7} {'|z-g|':>7} "
+        f"{'k-dist':>7} {'drift':>7} {'steps/s':>8}"
     )
     print(header)
     best = 0.0
@@ -73,12 +74,14 @@ def main(argv=None) -> int:
     for step, rs in sorted(by_step.items()):
 
         def mean(k, rs=rs):
-            return float(np.nanmean([r.get(k, np.nan) for r in rs]))
+            values = np.array([r.get(k, np.nan) for r in rs], float)
+            return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
 
         best = max(best, mean("success_eval_goal"))
         print(
             f"{step:>9d} {mean('success_eval_goal'):>9.2f} {mean('success_random_goal'):>7.2f} "
             f"{mean('repr_loss'):>7.3f} {mean('subgoal_distance'):>7.2f} "
+            f"{mean('latent_k_distance'):>7.2f} {mean('subgoal_drift'):>7.2f} "
             f"{mean('env_steps_per_s'):>8.0f}"
         )
     wall = time.perf_counter() - t0
