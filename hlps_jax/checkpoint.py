@@ -76,12 +76,21 @@ class Checkpointer:
             for i, x in enumerate(leaves)
             if np.prod(x.shape) > 0
         }
-        restored = self.manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-            ),
-        )
+        try:
+            restored = self.manager.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                ),
+            )
+        except ValueError as err:  # orbax: the saved leaves are not this state's
+            first = str(err).strip().splitlines()[0]
+            raise ValueError(
+                f"checkpoint {step} under {self.directory} does not fit this run's state "
+                f"({len(abstract)} arrays): the configuration or the version of hlps-jax "
+                "that wrote it differs; resume with the same ones, or start a new run "
+                f"directory (orbax: {first})"
+            ) from err
 
         def empty(x):
             zeros = np.zeros(x.shape, x.dtype)

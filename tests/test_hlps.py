@@ -171,12 +171,14 @@ def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(agent_rol
 def test_rebased_subgoal_is_the_stored_action_on_the_current_window_latent(agent_rollout):
     """``rebase_subgoals``: the low level's g is rebuilt at sample time as clip(z(s_seg) + a):
     z(s_seg) the float64 window posterior of the segment's first state (its predecessors
-    within the episode), a the stored high-level action; the reward compares z(s_{t+1}) with
-    that g. Recomputed from the raw buffer and the recorded segment steps."""
+    within the episode) under the current φ, a the stored high-level action; the reward
+    compares z(s_{t+1}) with that g. Recomputed from the raw buffer and the recorded segment
+    steps, for the φ of collection time and for a moved φ, with a clip that binds."""
     state, low, rec = agent_rollout["state"], agent_rollout["buffers"].low, agent_rollout["rec"]
     env_ = envs.PointEnv(episode_length=EPISODE, success_radius=1.0)
+    r = 1.0  # small enough that some rebased subgoals are clipped
     agent = HLPSAgent.for_env(
-        small_config(rebase_subgoals=True), env_, batch_size=32, random_steps=0
+        small_config(rebase_subgoals=True, subgoal_range=r), env_, batch_size=32, random_steps=0
     )
     data = jax.tree.map(np.asarray, low.data)
     assert int(low.size) == STEPS and int(low.head) == STEPS  # not wrapped: column = step
@@ -185,11 +187,11 @@ def test_rebased_subgoal_is_the_stored_action_on_the_current_window_latent(agent
         data.high_action[:, :STEPS], rec["high_action"].transpose(1, 0, 2)
     )
     key, b, span = jax.random.PRNGKey(12), 64, T + K - 1
-    batch = jax.device_get(agent.low_batch(state, low, key, b))
     env, start = jax.device_get(replay.sample_indices(low, key, b, window=span))
     amp, ell, noise = (float(v) for v in state.gp.positive())
+    moved_params = jax.tree.map(lambda p: 1.5 * p + 0.1, state.encoder_params)
 
-    def window_z(e, stop, prefix_cols, target):
+    def window_z(params, e, stop, prefix_cols, target):
         """Posterior at ``target`` over the prefix states kept: walking back, a state stays
         while no step from it to ``stop`` (exclusive) ended an episode."""
         window = [target]
@@ -198,28 +200,37 @@ def test_rebased_subgoal_is_the_stored_action_on_the_current_window_latent(agent
                 break
             window.insert(0, data.state[e, c])
         x = np.stack(window).astype(np.float64)
-        f = np.asarray(agent.encode(state.encoder_params, jnp.asarray(x, jnp.float32)), np.float64)
+        f = np.asarray(agent.encode(params, jnp.asarray(x, jnp.float32)), np.float64)
         return posterior_last(x, f, amp, ell, noise), len(window)
 
-    cut, moved = 0, 0
-    for i in range(b):
-        e, col = env[i], start[i] + span - 1
-        first = col - data.seg_offset[e, col]
-        assert first >= T - 1 and first > col - K
-        assert not data.done[e, first:col].any()  # a segment never spans an episode end
-        z_first, n = window_z(e, first, np.arange(first - T + 1, first), data.state[e, first])
-        cut += n < T
-        g = np.clip(z_first + data.high_action[e, col], -200.0, 200.0)
-        z_next, _ = window_z(e, col, np.arange(col - T + 2, col + 1), data.next_state[e, col])
-        np.testing.assert_allclose(batch.obs[i, -2:], g, rtol=2e-4, atol=2e-5)
-        np.testing.assert_allclose(batch.next_obs[i, -2:], g, rtol=2e-4, atol=2e-5)
-        np.testing.assert_array_equal(batch.obs[i, :-2], data.state[e, col])
-        np.testing.assert_allclose(
-            batch.reward[i], -np.linalg.norm(z_next - g), rtol=2e-4, atol=2e-5
-        )
-        moved += not np.allclose(g, data.subgoal[e, col], atol=1e-3)
+    cut, clipped, free, moved = 0, 0, 0, []
+    for params in (state.encoder_params, moved_params):
+        batch = jax.device_get(agent.low_batch(state.replace(encoder_params=params), low, key, b))
+        goals = []
+        for i in range(b):
+            e, col = env[i], start[i] + span - 1
+            first = col - data.seg_offset[e, col]
+            assert first >= T - 1 and first > col - K
+            assert not data.done[e, first:col].any()  # a segment never spans an episode end
+            prefix = np.arange(first - T + 1, first)
+            z_first, n = window_z(params, e, first, prefix, data.state[e, first])
+            cut += n < T
+            g = np.clip(z_first + data.high_action[e, col], -r, r)
+            clipped += np.sum(np.abs(g) == r)
+            free += np.sum(np.abs(g) < r)
+            prefix = np.arange(col - T + 2, col + 1)
+            z_next, _ = window_z(params, e, col, prefix, data.next_state[e, col])
+            np.testing.assert_allclose(batch.obs[i, -2:], g, rtol=2e-4, atol=2e-5)
+            np.testing.assert_allclose(batch.next_obs[i, -2:], g, rtol=2e-4, atol=2e-5)
+            np.testing.assert_array_equal(batch.obs[i, :-2], data.state[e, col])
+            np.testing.assert_allclose(
+                batch.reward[i], -np.linalg.norm(z_next - g), rtol=2e-4, atol=2e-5
+            )
+            goals.append(g)
+        moved.append(np.stack(goals))
     assert cut > 0  # some segments started an episode, so their window was cut
-    assert moved > 0  # the Kalman base of collection time differs from the window latent
+    assert clipped > 0 and free > 0
+    assert np.abs(moved[1] - moved[0]).max() > 0.1  # a moved φ moves the rebased subgoals
 
 
 def test_representation_loss_matches_a_float64_recomputation_of_its_windows(agent_rollout):

@@ -162,6 +162,10 @@ def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path)
     assert fresh.latest_step() == 5
     restored, meta = fresh.restore(jax.eval_shape(lambda: state))
     assert meta == {"env_steps": 20} and leaves_equal(restored, state)
+    # A state with one more array (another configuration or version): one clear error.
+    grown = (state, jnp.zeros(3))
+    with pytest.raises(ValueError, match="checkpoint 5 under .* does not fit this run's state"):
+        fresh.restore(jax.eval_shape(lambda: grown))
 
 
 def test_non_finite_loss_stops_the_run_and_keeps_the_last_checkpoint(tmp_path):

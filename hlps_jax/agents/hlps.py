@@ -1130,8 +1130,9 @@ class HLPSAgent:
             metrics["latent_k_distance"] = jnp.sum(valid * far) / jnp.maximum(jnp.sum(valid), 1)
         if cfg.learns_encoder and cfg.relabel_latents:  # how far stored subgoals lag φ
             span = cfg.window + cfg.k - 1
+            # A fold-in constant that no split index reaches (fold_in(k, 1) == split(k)[1]).
             env, start = replay.sample_indices(
-                buffers.low, jax.random.fold_in(k_extra, 1), b, window=span
+                buffers.low, jax.random.fold_in(k_extra, 0x5D1F7), b, window=span
             )
             offset = start + span - 1
             item = jax.tree.map(lambda x: x[:, 0], replay.gather(buffers.low, env, offset[:, None]))
