@@ -236,11 +236,15 @@ def test_rebased_subgoal_is_the_stored_action_on_the_current_window_latent(agent
 def test_representation_loss_matches_a_float64_recomputation_of_its_windows(agent_rollout):
     """Eq. objective on triplets (s_i, s_i+1, s_i+k): each z is the posterior over the window
     of T states ending at that state within its episode; triplets crossing an episode end
-    weigh 0. Recomputed from the raw buffer in NumPy."""
+    weigh 0; the logged scale is the mean ‖z_i − z_i+k‖ of the valid ones. Recomputed from
+    the raw buffer in NumPy."""
     agent, state, low = agent_rollout["agent"], agent_rollout["state"], agent_rollout["buffers"].low
     key, b = jax.random.PRNGKey(21), 48
-    loss = float(
-        agent.representation_loss(state.encoder_params, state.gp, agent.triplets(low, key, b))
+    loss, scale = (
+        float(v)
+        for v in agent.representation_loss_and_scale(
+            state.encoder_params, state.gp, agent.triplets(low, key, b)
+        )
     )
     w = agent.config.triplet_window
     env, start = jax.device_get(replay.sample_indices(low, key, b, window=w))
@@ -265,7 +269,7 @@ def test_representation_loss_matches_a_float64_recomputation_of_its_windows(agen
         f = enc(x)
         return posterior_last(x, f, amp, ell, noise), f[-1]
 
-    terms, weights, crossed = [], [], 0
+    terms, weights, crossed, far = [], [], 0, []
     for i in range(b):
         cols = (oldest + start[i] + np.arange(w)) % low.capacity
         e = env[i]
@@ -284,9 +288,12 @@ def test_representation_loss_matches_a_float64_recomputation_of_its_windows(agen
         margin = np.linalg.norm(z0 - z1) - np.linalg.norm(z0 - zk)
         terms.append(ratio * np.logaddexp(0.0, margin))
         weights.append(valid)
+        far.append(np.linalg.norm(z0 - zk))
     want = np.dot(terms, weights) / max(sum(weights), 1.0)
     assert 0 < crossed < b  # some triplets cross an episode end, most do not
     np.testing.assert_allclose(loss, want, rtol=2e-4)
+    # the logged scale (latent_k_distance): mean k-step distance over the valid triplets
+    np.testing.assert_allclose(scale, np.dot(far, weights) / sum(weights), rtol=2e-4)
 
 
 def latent_next(enc, seq, done, amp, ell, noise):

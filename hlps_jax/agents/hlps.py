@@ -882,15 +882,28 @@ class HLPSAgent:
         LESSON/HESS/HLPS-A). With ``encoder_old`` (HESS), ``stability ×`` the mean
         ‖φ(s_i) − φ_old(s_i)‖² over the better-learned half of the batch (per-triplet loss at
         or below its median: the paper's reading, see docs/methods.md) is added."""
+        return self.representation_loss_and_scale(
+            encoder_params, gp, batch, encoder_old, stability
+        )[0]
+
+    def representation_loss_and_scale(
+        self, encoder_params, gp: GPParams, batch: dict, encoder_old=None, stability=0.0
+    ) -> tuple[jax.Array, jax.Array]:
+        """``(loss, k_distance)``: :meth:`representation_loss` and, from the same latents
+        (no gradient), the latent's scale: the mean ‖z_i − z_{i+k}‖ over the valid triplets
+        (for ``value_and_grad(..., has_aux=True)``)."""
         cfg = self.config
         z, f, valid, target = self.triplet_latents(encoder_params, gp, batch)
+        far = jnp.linalg.norm(jax.lax.stop_gradient(z[0] - z[2]), axis=-1)
+        scale = jnp.sum(valid * far) / jnp.maximum(jnp.sum(valid), 1.0)
         if cfg.objective == "hlps":
             cap = cfg.far_cap or None
-            return hlps_loss(f[0], f[1], f[2], z[0], z[1], z[2], weights=valid, far_cap=cap)
+            loss = hlps_loss(f[0], f[1], f[2], z[0], z[1], z[2], weights=valid, far_cap=cap)
+            return loss, scale
         terms = lesson_terms(z[0], z[1], z[2], cfg.triplet_margin)
         loss = jnp.sum(valid * terms) / jnp.maximum(jnp.sum(valid), 1.0)
         if encoder_old is None:
-            return loss
+            return loss, scale
         s_i = target[0]
         drift = jnp.sum(
             jnp.square(
@@ -900,7 +913,7 @@ class HLPSAgent:
             axis=-1,
         )
         easy = valid * (jax.lax.stop_gradient(terms) <= jnp.median(jax.lax.stop_gradient(terms)))
-        return loss + stability * jnp.sum(easy * drift) / jnp.maximum(jnp.sum(easy), 1.0)
+        return loss + stability * jnp.sum(easy * drift) / jnp.maximum(jnp.sum(easy), 1.0), scale
 
     # --- baselines' pieces ---------------------------------------------------------------
     def hiro_relabel(
@@ -1045,12 +1058,13 @@ class HLPSAgent:
             out = {f"low_{name}": v for name, v in m.items()}
             out["repr_loss"] = jnp.zeros(())
             if cfg.learns_encoder:
-                loss, grads = jax.value_and_grad(self.representation_loss)(
-                    enc, state.gp, trip, old, stability
-                )
+                (loss, scale), grads = jax.value_and_grad(
+                    self.representation_loss_and_scale, has_aux=True
+                )(enc, state.gp, trip, old, stability)
                 upd, enc_opt = enc_tx.update(grads, enc_opt, enc)
                 enc = optax.apply_updates(enc, upd)
                 out["repr_loss"] = loss
+                out["latent_k_distance"] = scale  # the latent's scale (Eq. objective has none)
             if adj is not None:
                 loss, grads = jax.value_and_grad(self.adjacency_batch_loss)(
                     adj.params, adj, jax.random.fold_in(k, 1)
@@ -1123,11 +1137,6 @@ class HLPSAgent:
                     lambda new, cur: jnp.where(refresh, new, cur), enc, explore.encoder_old
                 )
             )
-        if cfg.learns_encoder:  # the latent's scale (Eq. objective has none), once per step
-            last = jax.tree.map(lambda x: x[-1], trips)
-            z, _, valid, _ = self.triplet_latents(enc, gp, last)
-            far = jnp.linalg.norm(z[0] - z[2], axis=-1)
-            metrics["latent_k_distance"] = jnp.sum(valid * far) / jnp.maximum(jnp.sum(valid), 1)
         if cfg.learns_encoder and cfg.relabel_latents:  # how far stored subgoals lag φ
             span = cfg.window + cfg.k - 1
             # A fold-in constant that no split index reaches (fold_in(k, 1) == split(k)[1]).
@@ -1181,13 +1190,13 @@ class HLPSAgent:
     @property
     def LOG_COLUMNS(self) -> tuple[str, ...]:  # noqa: N802 (the agent interface's name)
         """``metrics.csv`` columns: the HLPS ones, plus ``latent_k_distance`` (learned
-        subgoal spaces: the mean k-step latent distance ‖z_i − z_{i+k}‖ of the step's last
-        encoder batch, the latent's scale), ``subgoal_drift`` (learned subgoal spaces with
-        ``relabel_latents``: mean ‖g_rebased − g_stored‖ over one low-level batch of stored
-        steps, :meth:`rebased_subgoal` under the step's final φ; it includes the gap between
-        the Kalman base of collection time and the window latent), ``relabel_changed`` (HIRO's
-        correction), ``adjacency_loss`` (HRAC), ``explored`` (HESS: fraction of subgoals
-        from active exploration)."""
+        subgoal spaces: the mean k-step latent distance ‖z_i − z_{i+k}‖ over the step's
+        encoder batches as each update saw them, the latent's scale), ``subgoal_drift``
+        (learned subgoal spaces with ``relabel_latents``: mean ‖g_rebased − g_stored‖ over
+        one low-level batch of stored steps, :meth:`rebased_subgoal` under the step's final
+        φ; it includes the gap between the Kalman base of collection time and the window
+        latent), ``relabel_changed`` (HIRO's correction), ``adjacency_loss`` (HRAC),
+        ``explored`` (HESS: fraction of subgoals from active exploration)."""
         cfg, extra = self.config, ()
         if cfg.learns_encoder:
             extra += ("latent_k_distance",)
