@@ -53,6 +53,10 @@ from hlps_jax.sac import SACConfig
 from hlps_jax.types import Transition
 
 FAR = 1.0e4  # masked window states are moved this far apart: their kernel entries are exactly 0
+# Stored steps per training step behind the ``subgoal_drift`` diagnostic: its mean's s.e. is
+# 1/8 of their spread. A batch of 128 cost ≈ 4 % (± 4 %, noise) of a one-update pointmaze
+# step on the CPU; 64 halves that and leaves the training stream untouched.
+DRIFT_SAMPLES = 64
 
 
 CHOICES = types.MappingProxyType(
@@ -1141,7 +1145,7 @@ class HLPSAgent:
             span = cfg.window + cfg.k - 1
             # A fold-in constant that no split index reaches (fold_in(k, 1) == split(k)[1]).
             env, start = replay.sample_indices(
-                buffers.low, jax.random.fold_in(k_extra, 0x5D1F7), b, window=span
+                buffers.low, jax.random.fold_in(k_extra, 0x5D1F7), DRIFT_SAMPLES, window=span
             )
             offset = start + span - 1
             item = jax.tree.map(lambda x: x[:, 0], replay.gather(buffers.low, env, offset[:, None]))
@@ -1193,7 +1197,7 @@ class HLPSAgent:
         subgoal spaces: the mean k-step latent distance ‖z_i − z_{i+k}‖ over the step's
         encoder batches as each update saw them, the latent's scale), ``subgoal_drift``
         (learned subgoal spaces with ``relabel_latents``: mean ‖g_rebased − g_stored‖ over
-        one low-level batch of stored steps, :meth:`rebased_subgoal` under the step's final
+        ``DRIFT_SAMPLES`` stored steps, :meth:`rebased_subgoal` under the step's final
         φ; it includes the gap between the Kalman base of collection time and the window
         latent), ``relabel_changed`` (HIRO's correction), ``adjacency_loss`` (HRAC),
         ``explored`` (HESS: fraction of subgoals from active exploration)."""
