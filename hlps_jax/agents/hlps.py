@@ -53,9 +53,9 @@ from hlps_jax.sac import SACConfig
 from hlps_jax.types import Transition
 
 FAR = 1.0e4  # masked window states are moved this far apart: their kernel entries are exactly 0
-# Stored steps per training step behind the ``subgoal_drift`` diagnostic: its mean's s.e. is
-# 1/8 of their spread. A batch of 128 cost ≈ 4 % (± 4 %, noise) of a one-update pointmaze
-# step on the CPU; 64 halves that and leaves the training stream untouched.
+# Stored steps per training step behind the ``subgoal_drift`` diagnostic (its mean's s.e. is
+# 1/8 of their spread): one window posterior of this many segment starts per training step,
+# whatever the update count, drawn off the training stream.
 DRIFT_SAMPLES = 64
 
 
