@@ -41,6 +41,28 @@ class Checkpointer:
         self.manager.reload()
         return list(self.manager.all_steps())
 
+    def _mismatch(self, step: int, abstract: dict) -> str:
+        """How the arrays saved at ``step`` differ from ``abstract`` (name → shape/dtype),
+        in one phrase; ``""`` when they match (or the saved layout cannot be read, which
+        the restore itself then reports)."""
+        try:
+            saved = self.manager.item_metadata(step)["state"].tree
+        except Exception:  # noqa: BLE001 - unreadable metadata: let restore name the error
+            return ""
+        if set(saved) != set(abstract):
+            extra = sorted(set(saved) - set(abstract))
+            missing = sorted(set(abstract) - set(saved))
+            where = f"first saved-only {extra[0]}" if extra else f"first missing {missing[0]}"
+            return f"it holds {len(saved)} arrays, this run has {len(abstract)} ({where})"
+        for name in sorted(abstract):
+            want, got = abstract[name], saved[name]
+            if tuple(got.shape) != tuple(want.shape) or np.dtype(got.dtype) != want.dtype:
+                return (
+                    f"{name} is {tuple(got.shape)} {np.dtype(got.dtype)} there, "
+                    f"{tuple(want.shape)} {want.dtype} here"
+                )
+        return ""
+
     def save(self, step: int, state, meta: dict) -> None:
         """Write ``state`` (any pytree of arrays) and the JSON-able ``meta`` as ``step``;
         returns when the checkpoint is complete on disk."""
@@ -76,6 +98,13 @@ class Checkpointer:
             for i, x in enumerate(leaves)
             if np.prod(x.shape) > 0
         }
+        mismatch = self._mismatch(step, abstract)
+        if mismatch:
+            raise ValueError(
+                f"checkpoint {step} under {self.directory} does not fit this run's state: "
+                f"{mismatch}. The configuration or the version of hlps-jax that wrote it "
+                "differs; resume with the same ones, or start a new run directory"
+            )
         try:
             restored = self.manager.restore(
                 step,
@@ -83,13 +112,12 @@ class Checkpointer:
                     state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
                 ),
             )
-        except ValueError as err:  # orbax: the saved leaves are not this state's
-            first = str(err).strip().splitlines()[0]
+        except (ValueError, OSError, KeyError) as err:  # the layout fits: its files do not
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
             raise ValueError(
-                f"checkpoint {step} under {self.directory} does not fit this run's state "
-                f"({len(abstract)} arrays): the configuration or the version of hlps-jax "
-                "that wrote it differs; resume with the same ones, or start a new run "
-                f"directory (orbax: {first})"
+                f"checkpoint {step} under {self.directory} could not be read: its files are "
+                "damaged or incomplete; delete that step's directory to resume from the one "
+                f"before, or start a new run directory (orbax: {first})"
             ) from err
 
         def empty(x):

@@ -164,8 +164,18 @@ def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path)
     assert meta == {"env_steps": 20} and leaves_equal(restored, state)
     # A state with one more array (another configuration or version): one clear error.
     grown = (state, jnp.zeros(3))
-    with pytest.raises(ValueError, match="checkpoint 5 under .* does not fit this run's state"):
+    with pytest.raises(ValueError, match="does not fit this run's state: it holds .* arrays"):
         fresh.restore(jax.eval_shape(lambda: grown))
+    # Same arrays, one of another shape: the error names the array and both shapes.
+    first, *rest = jax.tree.leaves(state)
+    reshaped = [jnp.zeros((first.size + 1,), first.dtype), *rest]
+    with pytest.raises(ValueError, match=r"leaf_00000 is \(\) int32 there, \(2,\) int32 here"):
+        fresh.restore(jax.eval_shape(lambda: reshaped))
+    # The layout fits but the array files are damaged: "could not be read", not "does not fit".
+    for f in (tmp_path / "ckpt" / "5" / "state").rglob("d/*"):
+        f.write_bytes(b"junk")
+    with pytest.raises(ValueError, match="checkpoint 5 under .* could not be read: .*damaged"):
+        checkpoint.Checkpointer(tmp_path / "ckpt").restore(jax.eval_shape(lambda: state))
 
 
 def test_non_finite_loss_stops_the_run_and_keeps_the_last_checkpoint(tmp_path):
