@@ -465,6 +465,12 @@ def test_config_rejects_windows_longer_than_the_warm_up():
         with_overrides(tiny_config(), {"hlps": {"k": 0}}).validate()
     with pytest.raises(ValueError, match="hlps.far_cap must be >= 0, got -1"):
         with_overrides(tiny_config(), {"hlps": {"far_cap": -1.0}}).validate()
+    with pytest.raises(ValueError, match=r"hlps.drift_samples must be >= 0 \(0: no subgoal_drift"):
+        with_overrides(tiny_config(), {"hlps": {"drift_samples": -1}}).validate()
+    off = HLPSAgent(
+        HLPSConfig(drift_samples=0), state_size=1, goal_dim=1, action_size=1
+    ).LOG_COLUMNS
+    assert "latent_k_distance" in off and "subgoal_drift" not in off
     with pytest.raises(ValueError, match="hlps.rebase_subgoals needs a learned subgoal space"):
         with_overrides(
             tiny_config(), {"hlps": {"rebase_subgoals": True, "relabel_latents": False}}

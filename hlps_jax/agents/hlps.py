@@ -53,10 +53,6 @@ from hlps_jax.sac import SACConfig
 from hlps_jax.types import Transition
 
 FAR = 1.0e4  # masked window states are moved this far apart: their kernel entries are exactly 0
-# Stored steps per training step behind the ``subgoal_drift`` diagnostic (its mean's s.e. is
-# 1/8 of their spread): one window posterior of this many segment starts per training step,
-# whatever the update count, drawn off the training stream.
-DRIFT_SAMPLES = 64
 
 
 CHOICES = types.MappingProxyType(
@@ -91,7 +87,10 @@ class HLPSConfig:
     the current latent frame, ``g = clip(z(s_seg) + a, ±subgoal_range)`` with ``z(s_seg)`` the
     window latent of the segment's first state under the current φ and ``a`` the stored
     high-level action, instead of the absolute ``g`` set at collection time in an older
-    frame (docs/methods.md). ``terminal_on_success``:
+    frame (docs/methods.md). ``drift_samples``: stored steps per training step behind the
+    ``subgoal_drift`` diagnostic (64: its mean's s.e. is 1/8 of their spread; one window
+    posterior of that many segment starts per training step, whatever the update count, drawn
+    off the training stream); 0 turns the diagnostic off. ``terminal_on_success``:
     the high-level reward sums env rewards until the first success in the segment and the
     transition does not bootstrap past it (official code); False: plain sum, always
     bootstrap. ``high``/``low``: the two SAC learners (lr 2e-4, τ 0.005, γ 0.99, 3×256; the
@@ -136,6 +135,7 @@ class HLPSConfig:
     high_buffer_size: int = 100_000
     relabel_latents: bool = True
     rebase_subgoals: bool = False
+    drift_samples: int = 64
     terminal_on_success: bool = True
     high: SACConfig = SACConfig(learn_alpha=False, init_alpha=0.2)
     low: SACConfig = SACConfig(reward_scale=0.1)
@@ -221,6 +221,10 @@ class HLPSConfig:
                 raise ValueError(f"hlps.{name} must be > 0, got {getattr(self, name)}")
         if not self.gp_log_span >= 0:
             raise ValueError(f"hlps.gp_log_span must be >= 0, got {self.gp_log_span}")
+        if self.drift_samples < 0:
+            raise ValueError(
+                f"hlps.drift_samples must be >= 0 (0: no subgoal_drift), got {self.drift_samples}"
+            )
         if self.high_random_steps < 0:
             raise ValueError(f"hlps.high_random_steps must be >= 0, got {self.high_random_steps}")
         if not self.encoder_hidden or min(self.encoder_hidden) < 1:
@@ -238,6 +242,12 @@ class HLPSConfig:
     @property
     def learns_encoder(self) -> bool:
         return self.subgoal_space == "latent"
+
+    @property
+    def logs_drift(self) -> bool:
+        """Whether ``subgoal_drift`` is computed: a learned φ, rewards from the current φ,
+        and ``drift_samples`` > 0."""
+        return self.learns_encoder and self.relabel_latents and self.drift_samples > 0
 
     @property
     def triplet_window(self) -> int:
@@ -1141,11 +1151,11 @@ class HLPSAgent:
                     lambda new, cur: jnp.where(refresh, new, cur), enc, explore.encoder_old
                 )
             )
-        if cfg.learns_encoder and cfg.relabel_latents:  # how far stored subgoals lag φ
+        if cfg.logs_drift:  # how far stored subgoals lag φ
             span = cfg.window + cfg.k - 1
             # A fold-in constant that no split index reaches (fold_in(k, 1) == split(k)[1]).
             env, start = replay.sample_indices(
-                buffers.low, jax.random.fold_in(k_extra, 0x5D1F7), DRIFT_SAMPLES, window=span
+                buffers.low, jax.random.fold_in(k_extra, 0x5D1F7), cfg.drift_samples, window=span
             )
             offset = start + span - 1
             item = jax.tree.map(lambda x: x[:, 0], replay.gather(buffers.low, env, offset[:, None]))
@@ -1197,14 +1207,14 @@ class HLPSAgent:
         subgoal spaces: the mean k-step latent distance ‖z_i − z_{i+k}‖ over the step's
         encoder batches as each update saw them, the latent's scale), ``subgoal_drift``
         (learned subgoal spaces with ``relabel_latents``: mean ‖g_rebased − g_stored‖ over
-        ``DRIFT_SAMPLES`` stored steps, :meth:`rebased_subgoal` under the step's final
+        ``drift_samples`` stored steps, :meth:`rebased_subgoal` under the step's final
         φ; it includes the gap between the Kalman base of collection time and the window
         latent), ``relabel_changed`` (HIRO's correction), ``adjacency_loss`` (HRAC),
         ``explored`` (HESS: fraction of subgoals from active exploration)."""
         cfg, extra = self.config, ()
         if cfg.learns_encoder:
             extra += ("latent_k_distance",)
-        if cfg.learns_encoder and cfg.relabel_latents:
+        if cfg.logs_drift:
             extra += ("subgoal_drift",)
         if cfg.correction == "hiro":
             extra += ("relabel_changed",)
