@@ -10,6 +10,7 @@ The N env steps alone are timed too, and the ceiling with them paid in sequence.
 
     python -m experiments.bench_hlps                     # CPU: N = 16
     python -m experiments.bench_hlps --envs 16,256,2048  # GPU
+    python -m experiments.bench_hlps --variant hlps.drift_samples=0  # a setting's cost
 """
 
 from __future__ import annotations
@@ -26,12 +27,14 @@ from experiments import benchlib
 HIDDEN = (256, 256, 256)
 
 
-def _config(task, agent, n, batch, seeds, steps):
+def _config(task, agent, n, batch, seeds, steps, overrides=None):
     from hlps_jax.config import preset, with_overrides
 
     cfg = preset(task, agent)
+    if overrides:
+        cfg = with_overrides(cfg, overrides)
     span = cfg.hlps.triplet_window + 1
-    return with_overrides(
+    cfg = with_overrides(
         cfg,
         {
             "num_envs": n,
@@ -48,14 +51,17 @@ def _config(task, agent, n, batch, seeds, steps):
             "env": {"xy_noise": 0.1},
         },
     )
+    cfg.validate()
+    return cfg
 
 
-def prepare_trainer(env, task, agent, n, batch, seeds, steps) -> dict:
-    """The trainer's interval program for this row, initialised and compiled (no evaluation
-    program: the benchmark never evaluates)."""
+def prepare_trainer(env, task, agent, n, batch, seeds, steps, overrides=None) -> dict:
+    """The trainer's interval program for this row (``overrides``: nested config changes on
+    top of the preset, for ``--variant``), initialised and compiled (no evaluation program:
+    the benchmark never evaluates)."""
     from hlps_jax.train import Programs
 
-    cfg = _config(task, agent, n, batch, seeds, steps)
+    cfg = _config(task, agent, n, batch, seeds, steps, overrides)
     programs = Programs(cfg, env)
     t0 = time.perf_counter()
     state = programs.init(jax.random.PRNGKey(0))
@@ -89,9 +95,9 @@ def time_trainer(p: dict, steps: int) -> dict:
     }
 
 
-def measure_trainer(env, task, agent, n, batch, seeds, steps) -> dict:
+def measure_trainer(env, task, agent, n, batch, seeds, steps, overrides=None) -> dict:
     """:func:`prepare_trainer` then :func:`time_trainer`."""
-    return time_trainer(prepare_trainer(env, task, agent, n, batch, seeds, steps), steps)
+    return time_trainer(prepare_trainer(env, task, agent, n, batch, seeds, steps, overrides), steps)
 
 
 def prepare_ceiling(obs_size, action_size, batch, updates) -> dict:
@@ -164,6 +170,7 @@ def time_env(p: dict) -> dict:
 
 def main(argv=None) -> None:
     import envs
+    from hlps_jax.config import HIERARCHICAL, set_overrides
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="antpush", choices=list(envs.names()))
@@ -189,6 +196,14 @@ def main(argv=None) -> None:
         help="comma list of hierarchical methods (hess, lesson, hrac, ...) to time against "
         "HLPS at the first N (same trainer, N, batch and ratios)",
     )
+    parser.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE[,FIELD=VALUE]",
+        help="an HLPS configuration to time against the preset at the first N (same "
+        "trainer, N, batch and ratios), e.g. hlps.drift_samples=0; repeatable",
+    )
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
@@ -203,6 +218,20 @@ def main(argv=None) -> None:
         benchlib.compile_threads(args.compile_threads, 1)
     except ValueError as e:
         parser.error(str(e))
+
+    methods = [m for m in args.methods.split(",") if m]  # checked before any row runs
+    bad = [m for m in methods if m not in HIERARCHICAL or m == "hlps"]
+    if bad:
+        others = ", ".join(m for m in HIERARCHICAL if m != "hlps")
+        parser.error(f"--methods {','.join(bad)}: allowed {others}")
+    variants = {}
+    for variant in args.variant:
+        try:
+            overrides = set_overrides([x for x in variant.split(",") if x])
+            _config(args.task, "hlps", ns[0], args.batch, 1, args.steps, overrides)
+        except (ValueError, TypeError, AttributeError) as e:
+            parser.error(f"--variant {variant!r}: {e}")
+        variants[variant] = overrides
 
     env = envs.make(args.task)
     rows, single = [], {}
@@ -249,13 +278,6 @@ def main(argv=None) -> None:
         rows.append(row)
         print(row, flush=True)
         _write(args, rows, partial=True)
-    methods = [m for m in args.methods.split(",") if m]
-    from hlps_jax.config import HIERARCHICAL
-
-    bad = [m for m in methods if m not in HIERARCHICAL or m == "hlps"]
-    if bad:
-        others = ", ".join(m for m in HIERARCHICAL if m != "hlps")
-        parser.error(f"--methods {','.join(bad)}: allowed {others}")
     for method in methods:
         n = ns[0]
         ref = single.get(n) or measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
@@ -264,6 +286,23 @@ def main(argv=None) -> None:
         rows.append(
             {
                 "what": f"{method} vs hlps",
+                "n": n,
+                "hlps_sps": ref["sps"],
+                "method_sps": other["sps"],
+                "hlps_compile_s": other["compile_s"],
+                "of_hlps": other["sps"] / ref["sps"],
+            }
+        )
+        print(rows[-1], flush=True)
+        _write(args, rows, partial=True)
+    for variant, overrides in variants.items():
+        n = ns[0]
+        ref = single.get(n) or measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
+        single[n] = ref
+        other = measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps, overrides)
+        rows.append(
+            {
+                "what": f"hlps {variant} vs hlps",
                 "n": n,
                 "hlps_sps": ref["sps"],
                 "method_sps": other["sps"],

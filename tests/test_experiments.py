@@ -63,6 +63,23 @@ def test_command_line_lists_runs_and_rejects_bad_input(capsys):
         assert msg in capsys.readouterr().err
 
 
+def test_bench_hlps_rejects_bad_rows_before_timing_any(capsys, tmp_path):
+    """A bad --variant or --methods exits 2 naming it, before a row runs or a JSON is written
+    (the checks used to come after the per-N rows)."""
+    from experiments import bench_hlps
+
+    for argv, msg in [
+        (["--variant", "hlps.drift_samples=-1"], "hlps.drift_samples must be >= 0"),
+        (["--variant", "hlps.nosuch=1"], "nosuch"),
+        (["--methods", "ppo"], "--methods ppo: allowed"),
+    ]:
+        with pytest.raises(SystemExit) as err:
+            bench_hlps.main(["--task", "pointmaze", "--out", str(tmp_path), *argv])
+        assert err.value.code == 2
+        assert msg in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
 def synthetic_rows(experiment="table3", tasks=("antmaze", "antpush"), seeds=3, points=5):
     rng = np.random.default_rng(0)
     rows = []
