@@ -278,31 +278,17 @@ def main(argv=None) -> None:
         rows.append(row)
         print(row, flush=True)
         _write(args, rows, partial=True)
-    for method in methods:
+    # Other methods, then HLPS variants, each against HLPS's preset at the first N.
+    others = [(f"{m} vs hlps", m, None) for m in methods]
+    others += [(f"hlps {v} vs hlps", "hlps", o) for v, o in variants.items()]
+    for what, agent, overrides in others:
         n = ns[0]
         ref = single.get(n) or measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
         single[n] = ref
-        other = measure_trainer(env, args.task, method, n, args.batch, 1, args.steps)
+        other = measure_trainer(env, args.task, agent, n, args.batch, 1, args.steps, overrides)
         rows.append(
             {
-                "what": f"{method} vs hlps",
-                "n": n,
-                "hlps_sps": ref["sps"],
-                "method_sps": other["sps"],
-                "hlps_compile_s": other["compile_s"],
-                "of_hlps": other["sps"] / ref["sps"],
-            }
-        )
-        print(rows[-1], flush=True)
-        _write(args, rows, partial=True)
-    for variant, overrides in variants.items():
-        n = ns[0]
-        ref = single.get(n) or measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps)
-        single[n] = ref
-        other = measure_trainer(env, args.task, "hlps", n, args.batch, 1, args.steps, overrides)
-        rows.append(
-            {
-                "what": f"hlps {variant} vs hlps",
+                "what": what,
                 "n": n,
                 "hlps_sps": ref["sps"],
                 "method_sps": other["sps"],
