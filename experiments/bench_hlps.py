@@ -207,7 +207,6 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
-    benchlib.no_compilation_cache()
     try:
         ns = [int(x) for x in args.envs.split(",") if x]
     except ValueError:
@@ -232,6 +231,7 @@ def main(argv=None) -> None:
         except (ValueError, TypeError, AttributeError) as e:
             parser.error(f"--variant {variant!r}: {e}")
         variants[variant] = overrides
+    benchlib.no_compilation_cache()  # only once every argument is known to be good
 
     env = envs.make(args.task)
     rows, single = [], {}

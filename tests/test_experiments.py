@@ -65,7 +65,10 @@ def test_command_line_lists_runs_and_rejects_bad_input(capsys):
 
 def test_bench_hlps_rejects_bad_rows_before_timing_any(capsys, tmp_path):
     """A bad --variant or --methods exits 2 naming it, before a row runs or a JSON is written
-    (the checks used to come after the per-N rows)."""
+    (the checks used to come after the per-N rows), and before it switches the process's
+    compilation cache off."""
+    import jax
+
     from experiments import bench_hlps
 
     for argv, msg in [
@@ -78,6 +81,7 @@ def test_bench_hlps_rejects_bad_rows_before_timing_any(capsys, tmp_path):
         assert err.value.code == 2
         assert msg in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+    assert jax.config.jax_enable_compilation_cache  # the run's shared cache is still on
 
 
 def synthetic_rows(experiment="table3", tasks=("antmaze", "antpush"), seeds=3, points=5):
