@@ -55,6 +55,15 @@ def _config(task, agent, n, batch, seeds, steps, overrides=None):
     return cfg
 
 
+def _leaves(tree: dict, prefix: str = ""):
+    """``("hlps.k", 5)`` pairs of a nested override dict (:func:`set_overrides`'s)."""
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            yield from _leaves(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
 def prepare_trainer(env, task, agent, n, batch, seeds, steps, overrides=None) -> dict:
     """The trainer's interval program for this row (``overrides``: nested config changes on
     top of the preset, for ``--variant``), initialised and compiled (no evaluation program:
@@ -225,11 +234,24 @@ def main(argv=None) -> None:
         parser.error(f"--methods {','.join(bad)}: allowed {others}")
     variants = {}
     for variant in args.variant:
+        items = [x for x in variant.split(",") if x]
         try:
-            overrides = set_overrides([x for x in variant.split(",") if x])
-            _config(args.task, "hlps", ns[0], args.batch, 1, args.steps, overrides)
+            overrides = set_overrides(items)
+            cfg = _config(args.task, "hlps", ns[0], args.batch, 1, args.steps, overrides)
         except (ValueError, TypeError, AttributeError) as e:
             parser.error(f"--variant {variant!r}: {e}")
+        # A field the benchmark sets itself (N, batch, warm-up, networks, ...) would be
+        # overwritten: refuse it rather than time the preset under the variant's name.
+        fixed = [
+            name
+            for name, value in _leaves(overrides)
+            if functools.reduce(getattr, name.split("."), cfg) != value
+        ]
+        if fixed:
+            parser.error(
+                f"--variant {variant!r}: {', '.join(fixed)} set by the benchmark itself "
+                "(--envs, --batch, --steps or the fixed row settings); allowed: other fields"
+            )
         variants[variant] = overrides
     benchlib.no_compilation_cache()  # only once every argument is known to be good
 

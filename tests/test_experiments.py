@@ -74,6 +74,7 @@ def test_bench_hlps_rejects_bad_rows_before_timing_any(capsys, tmp_path):
     for argv, msg in [
         (["--variant", "hlps.drift_samples=-1"], "hlps.drift_samples must be >= 0"),
         (["--variant", "hlps.nosuch=1"], "nosuch"),
+        (["--variant", "hlps.k=10,num_envs=4"], "num_envs set by the benchmark itself"),
         (["--methods", "ppo"], "--methods ppo: allowed"),
     ]:
         with pytest.raises(SystemExit) as err:
