@@ -35,6 +35,9 @@ LEGS = (
     ("right_back_leg", (1, -1), 4, "1 1 0", (30, 70)),
 )
 WALL_CONTACTS = ("torso", "torso_feet", "all")
+ANT_NV = 14  # the free joint's 6 DOFs and 8 hinges; each block adds one per slide axis
+DOF_PADDINGS = ("auto", "none")
+GPU_WARP = 32
 INTEGRATORS = {"rk4": "RK4", "euler": "Euler", "implicitfast": "implicitfast"}
 
 
@@ -64,6 +67,12 @@ class Physics:
     # its Cholesky (envs.base.mjx_linalg): "library" (a dot and LAPACK/cuSOLVER/cuBLAS calls,
     # MJX's own) or "fused" (elementwise code XLA fuses; equal up to float32 rounding)
     linalg: str = "library"
+    # "auto" appends one inert DOF (a body on a slide joint that nothing touches or drives)
+    # when the model's nv divides the GPU warp (32), as Push's and Fall's 16 do: XLA:GPU then
+    # emits the solver's many length-nv row reductions as reduction kernels instead of loops,
+    # which halved their step on the H100 (padding_dofs). Every other DOF moves exactly as
+    # without it. "none": the model as written
+    dof_padding: str = "auto"
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -79,6 +88,8 @@ class Physics:
             raise ValueError(f"rk4_unroll {self.rk4_unroll!r}: allowed {RK4_UNROLLS}")
         if self.linalg not in LINALGS:
             raise ValueError(f"linalg {self.linalg!r}: allowed {LINALGS}")
+        if self.dof_padding not in DOF_PADDINGS:
+            raise ValueError(f"dof_padding {self.dof_padding!r}: allowed {DOF_PADDINGS}")
         for name in ("frame_skip", "solver_iterations", "ls_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -134,6 +145,36 @@ def ant_xml(z0: float, wall_contacts: str) -> str:
     )
 
 
+def padding_dofs(nv: int, dof_padding: str) -> int:
+    """Inert DOFs to append to a model of ``nv`` DOFs: one under ``"auto"`` when ``nv``
+    divides the GPU warp (``32 % nv == 0``), else none.
+
+    XLA:GPU emits a row reduction as a reduction kernel when its length is at least a warp
+    or divides one, and as part of an elementwise loop otherwise (its heuristic for when the
+    reduction emitter is the faster one). MJX's Newton solver is a long chain of reductions
+    over the nv axis (``J @ qacc``, ``M @ x``, the line search's dot products) batched over
+    thousands of envs, and at nv 16 the reduction kernels made Push's and Fall's solve 2.4 ×
+    the plain ant's (nv 14) on the H100 (BENCHMARKS.md). One more DOF (nv 17) keeps them
+    loops, as at 14 or 15: the optimised HLO of a deviceless H100 compile of the solve has
+    30 reduction and 19 loop fusions at nv 16, 11 and 33 at nv 14 and 15, 16 and 31 at 17."""
+    return int(dof_padding == "auto" and GPU_WARP % nv == 0)
+
+
+def padding_xml(k: int) -> str:
+    """``k`` inert DOFs: bodies of unit mass on x slides, 20 below the floor, with no geom,
+    damping or armature. Nothing acts on them (gravity is normal to the slide), so they stay
+    at rest, and their mass-matrix block is decoupled from every other DOF's. They come
+    after the ant and before the blocks (qpos ``[ant 15, padding, blocks]``): the
+    observation's ``qpos[:15]`` and the blocks' coordinates, last, keep their places."""
+    return "".join(
+        f'<body name="dof_pad{i}" pos="0 {i} -20">'
+        '<inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>'
+        f'<joint name="dof_pad{i}" type="slide" axis="1 0 0" limited="false" damping="0" '
+        'armature="0"/></body>'
+        for i in range(k)
+    )
+
+
 def model_xml(maze: Maze, physics: Physics) -> str:
     """The whole MJCF: options, defaults, maze, ant, blocks, motors."""
     solimp = ".995 .995 .01" if maze.blocks else ".8 .8 .01"
@@ -152,6 +193,7 @@ def model_xml(maze: Maze, physics: Physics) -> str:
         for j in ACTUATOR_ORDER
     )
     z0 = TORSO_Z + maze.height_offset
+    nv = ANT_NV + sum(len(b.axes) for b in maze.blocks)
     return f"""<mujoco model="ant_maze">
 <compiler angle="degree" inertiafromgeom="true"/>
 <option timestep="{physics.timestep:.6g}" integrator="{INTEGRATORS[physics.integrator]}"
@@ -169,6 +211,7 @@ def model_xml(maze: Maze, physics: Physics) -> str:
 <light pos="0 0 30" dir="0 0 -1" directional="true"/>
 {world_xml(maze)}
 {ant_xml(z0, physics.wall_contacts)}
+{padding_xml(padding_dofs(nv, physics.dof_padding))}
 {blocks_xml(maze, physics.block_contacts)}
 </worldbody>
 <actuator>{motors}</actuator>

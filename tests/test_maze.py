@@ -18,7 +18,9 @@ def test_every_generated_mjcf_loads_in_the_c_engine(name):
     assert [m.joint(m.actuator_trnid[a, 0]).name for a in range(8)] == list(ant.ACTUATOR_ORDER)
     np.testing.assert_allclose(m.actuator_ctrlrange, [[-16, 16]] * 8)
     ant_mass = sum(
-        m.body_mass[m.body(b).id] for b in range(m.nbody) if not m.body(b).name.startswith("block")
+        m.body_mass[b]
+        for b in range(m.nbody)
+        if not m.body(b).name.startswith(("block", "dof_pad"))
     )
     assert ant_mass == pytest.approx(0.9109, abs=2e-4)  # rllab ant, density 5
     d = mujoco.MjData(m)
@@ -101,6 +103,51 @@ def test_bad_layouts_and_physics_are_rejected():
         ant.Physics(wall_contacts="legs")
     with pytest.raises(ValueError, match="frame_skip must be >= 1"):
         ant.Physics(frame_skip=0)
+    with pytest.raises(ValueError, match=r"dof_padding 'on': allowed \('auto', 'none'\)"):
+        ant.Physics(dof_padding="on")
+
+
+def test_dof_padding_appends_one_inert_dof_that_changes_no_trajectory():
+    """``dof_padding="auto"``: one extra DOF exactly where nv divides the GPU warp (Push and
+    Fall, nv 16 → 17); in MuJoCo's C engine (float64) every other coordinate follows the
+    unpadded model's trajectory to rounding, and the padding stays at rest."""
+    assert [ant.padding_dofs(nv, "auto") for nv in (8, 14, 15, 16, 17, 32)] == [1, 0, 0, 1, 0, 1]
+    assert ant.padding_dofs(16, "none") == 0
+    nvs = {
+        t: (envs.make(t).mj_model.nv, envs.make(t, dof_padding="none").mj_model.nv) for t in TASKS
+    }
+    assert nvs == {
+        "ant": (14, 14),
+        "antmaze": (14, 14),
+        "antmaze_large": (14, 14),
+        "antpush": (17, 16),
+        "antfall": (17, 16),
+        "antfourrooms": (14, 14),
+    }
+    for task in ("antpush", "antfall"):
+        padded = envs.make(task).mj_model
+        plain = envs.make(task, dof_padding="none").mj_model
+        pad = padded.jnt_qposadr[padded.joint("dof_pad0").id]
+        assert pad == 15 and padded.jnt_dofadr[padded.joint("dof_pad0").id] == 14  # after the ant
+        rng = np.random.default_rng(1)
+        ours, theirs = mujoco.MjData(padded), mujoco.MjData(plain)
+        start = plain.qpos0 + np.r_[rng.uniform(-0.1, 0.1, 15), np.zeros(plain.nq - 15)]
+        start[1] = 2.6 if task == "antpush" else 0.0  # Push: the torso against the block
+        ours.qpos[:] = np.insert(start, pad, 0.0)
+        theirs.qpos[:] = start
+        theirs.qvel[:14] = 0.1 * rng.normal(size=14)
+        ours.qvel[:] = np.insert(theirs.qvel, 14, 0.0)
+        for _ in range(300):
+            ours.ctrl[:] = theirs.ctrl[:] = rng.uniform(-16, 16, 8)
+            mujoco.mj_step(padded, ours)
+            mujoco.mj_step(plain, theirs)
+        assert ours.qpos[pad] == 0.0 and ours.qvel[14] == 0.0
+        assert np.abs(theirs.qpos[:15] - start[:15]).max() > 0.1  # the ant moved
+        if task == "antpush":
+            assert abs(theirs.qpos[-1] - start[-1]) > 0.1  # and pushed the block
+        # float64: 1e-13 apart after 300 frames (the padding's zeros enter sums exactly)
+        np.testing.assert_allclose(np.delete(ours.qpos, pad), theirs.qpos, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(np.delete(ours.qvel, 14), theirs.qvel, rtol=0, atol=1e-10)
 
 
 def _scripted_block_push(task, block_contacts, force, frames=800):
