@@ -344,3 +344,30 @@ def test_latent_scale_rejects_bad_input_before_any_work(capsys):
             latent_scale.main(argv)
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_hlo_kinds_counts_fusions_and_needs_the_cuda_plugin(capsys):
+    """hlo_kinds counts an optimised HLO's fusions by emitter kind and its library calls; a
+    bad model is refused first, and without jax's CUDA plugin (CI) it says what to install."""
+    from experiments import hlo_kinds
+
+    text = (
+        "%a = f32[4096,16]{1,0} fusion(%p), kind=kInput, calls=%fused_reduce\n"
+        "%b = f32[4096,16]{1,0} fusion(%a), kind=kLoop, calls=%fused_add\n"
+        "%c = f32[4096,104]{1,0} fusion(%b), kind=kInput, calls=%fused_reduce.1\n"
+        '%d = f32[4096,16,16]{2,1,0} custom-call(%c), custom_call_target="cusolver_potrf_ffi"\n'
+    )
+    assert hlo_kinds.fusion_kinds(text) == {
+        "kLoop": 1,
+        "kInput": 2,
+        "kCustom": 0,
+        "cusolver_potrf_ffi": 1,
+    }
+    for argv, msg in (
+        (["--models", "antpush:nope"], "--models: variant 'nope'; allowed: full"),
+        (["--models", "ant", "--envs", "0"], "--envs must be >= 1"),
+        (["--models", "ant"], "install jax's CUDA plugin"),
+    ):
+        with pytest.raises(SystemExit) as err:
+            hlo_kinds.main(argv)
+        assert err.value.code == 2 and msg in capsys.readouterr().err
