@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
+
 from envs.base import LINALGS, RK4_UNROLLS, check_precision
 from envs.maze import (
     BIT_BLOCK,
@@ -36,7 +38,8 @@ LEGS = (
 )
 WALL_CONTACTS = ("torso", "torso_feet", "all")
 ANT_NV = 14  # the free joint's 6 DOFs and 8 hinges; each block adds one per slide axis
-DOF_PADDINGS = ("auto", "none")
+DOF_PADDINGS = ("auto", "always", "none")
+GPU_PLATFORMS = ("gpu", "cuda", "rocm")
 GPU_WARP = 32
 INTEGRATORS = {"rk4": "RK4", "euler": "Euler", "implicitfast": "implicitfast"}
 
@@ -67,11 +70,11 @@ class Physics:
     # its Cholesky (envs.base.mjx_linalg): "library" (a dot and LAPACK/cuSOLVER/cuBLAS calls,
     # MJX's own) or "fused" (elementwise code XLA fuses; equal up to float32 rounding)
     linalg: str = "library"
-    # "auto" appends one inert DOF (a body on a slide joint that nothing touches or drives)
-    # when the model's nv divides the GPU warp (32), as Push's and Fall's 16 do: XLA:GPU then
-    # emits the solver's many length-nv row reductions as reduction kernels instead of loops,
-    # which halved their step on the H100 (padding_dofs). Every other DOF moves exactly as
-    # without it. "none": the model as written
+    # One inert DOF (a body on a slide joint that nothing touches or drives) appended where
+    # the model's nv divides the GPU warp (32), as Push's and Fall's 16 do: XLA:GPU then
+    # emits the solver's many length-nv row reductions as reduction kernels instead of
+    # loops (padding_dofs). "auto": on GPU backends only (the backend envs.make runs on),
+    # "always", or "none". Every other DOF moves as without it
     dof_padding: str = "auto"
 
     def __post_init__(self):
@@ -145,19 +148,24 @@ def ant_xml(z0: float, wall_contacts: str) -> str:
     )
 
 
-def padding_dofs(nv: int, dof_padding: str) -> int:
-    """Inert DOFs to append to a model of ``nv`` DOFs: one under ``"auto"`` when ``nv``
-    divides the GPU warp (``32 % nv == 0``), else none.
+def padding_dofs(nv: int, dof_padding: str, platform: str) -> int:
+    """Inert DOFs to append to a model of ``nv`` DOFs that runs on ``platform`` (a JAX
+    backend name): one when ``nv`` divides the GPU warp (``32 % nv == 0``) under
+    ``"always"``, or under ``"auto"`` on a GPU; else none.
 
     XLA:GPU emits a row reduction as a reduction kernel when its length is at least a warp
-    or divides one, and as part of an elementwise loop otherwise (its heuristic for when the
-    reduction emitter is the faster one). MJX's Newton solver is a long chain of reductions
-    over the nv axis (``J @ qacc``, ``M @ x``, the line search's dot products) batched over
-    thousands of envs, and at nv 16 the reduction kernels made Push's and Fall's solve 2.4 ×
-    the plain ant's (nv 14) on the H100 (BENCHMARKS.md). One more DOF (nv 17) keeps them
-    loops, as at 14 or 15: the optimised HLO of a deviceless H100 compile of the solve has
-    30 reduction and 19 loop fusions at nv 16, 11 and 33 at nv 14 and 15, 16 and 31 at 17."""
-    return int(dof_padding == "auto" and GPU_WARP % nv == 0)
+    or divides one, and inlines it into an elementwise loop otherwise (its guess at which is
+    faster). MJX's Newton solver is a long chain of reductions over the nv axis
+    (``J @ qacc``, ``M @ x``, the line search's dot products) batched over thousands of
+    envs, and at nv 16 Push's and Fall's solve took 2.4 × the plain ant's (nv 14) on the
+    H100 (BENCHMARKS.md). One more DOF (nv 17) keeps them loops, as at 14 or 15: a
+    deviceless H100 compile of the solve (``experiments/hlo_kinds.py``) has 30 reduction
+    and 19 loop fusions at nv 16, 11–16 and 31–33 at nv 14, 15 and 17. XLA:CPU has no such
+    rule, so ``"auto"`` leaves CPU models as written."""
+    if dof_padding not in DOF_PADDINGS:
+        raise ValueError(f"dof_padding {dof_padding!r}: allowed {DOF_PADDINGS}")
+    wanted = dof_padding == "always" or (dof_padding == "auto" and platform in GPU_PLATFORMS)
+    return int(wanted and GPU_WARP % nv == 0)
 
 
 def padding_xml(k: int) -> str:
@@ -211,7 +219,7 @@ def model_xml(maze: Maze, physics: Physics) -> str:
 <light pos="0 0 30" dir="0 0 -1" directional="true"/>
 {world_xml(maze)}
 {ant_xml(z0, physics.wall_contacts)}
-{padding_xml(padding_dofs(nv, physics.dof_padding))}
+{padding_xml(padding_dofs(nv, physics.dof_padding, jax.default_backend()))}
 {blocks_xml(maze, physics.block_contacts)}
 </worldbody>
 <actuator>{motors}</actuator>

@@ -15,9 +15,10 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 - ``no_block_walls``: the block stops touching the wall boxes and border planes (box–box).
 - ``no_block``: the block touches nothing (its pairs with the ant too).
 - ``static_block``: the block's slide joints removed (a static box welded to the world, nv
-  the plain ant's 14, 15 with the padding DOF): the ant still touches it, the block's own pairs with walls
-  and floor drop (MuJoCo skips pairs of two static bodies). Against ``no_block`` (the DOFs
-  stay, every block contact goes) it tells the block's two DOFs from its contacts.
+  the plain ant's 14, or 15 with the padding DOF): the ant still touches it, the block's
+  own pairs with walls and floor drop (MuJoCo skips pairs of two static bodies). Against
+  ``no_block`` (the DOFs stay, every block contact goes) it tells the block's two DOFs from
+  its contacts.
 - ``soft_solimp``: every geom's solimp set to the mazes' without blocks (.8, .8, .01)
   instead of (.995, .995, .01): prices the stiffer contacts' solver iterations.
 - ``fused_linalg`` (a physics option): ``linalg="fused"``, MJX's dense Cholesky of the mass
@@ -28,8 +29,9 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
   1e-9 mass sliding in x, the block sliding in y inside it), one joint per body as in the
   ant's legs: same nq and nv, a tree one level deeper. Prices MJX's grouping of a body with
   two joints against bodies with one.
-- ``unpadded`` (a physics option): ``dof_padding="none"``, Push's and Fall's nv 16 without
-  the inert 17th DOF that ``"auto"`` appends (``envs.ant.padding_dofs``).
+- ``padded``, ``unpadded`` (a physics option): ``dof_padding="always"`` / ``"none"``,
+  Push's and Fall's nv 16 with and without the inert 17th DOF that ``"auto"`` appends on
+  GPUs (``envs.ant.padding_dofs``); one of them is ``full``.
 - ``no_ant_walls``: the ant's spheres (torso, foot tips) stop touching the wall boxes
   (sphere–box pairs; the border planes, the block and the floor stay).
 - ``pairs<K>`` (a physics option, not a diagnostic): MJX's broad phase keeps the ``K``
@@ -70,8 +72,10 @@ VARIANTS = (
     "static_block",
     "fused_linalg",
     "nested_slides",
+    "padded",
     "unpadded",
 )
+PADDINGS = {"padded": "always", "unpadded": "none"}  # envs.ant.padding_dofs
 OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
 BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split them off
 BIT_BLOCK_WALL = 64  # a fresh bit: wall boxes that only the block touches (no_ant_walls)
@@ -92,8 +96,8 @@ def variant_options(variant: str) -> dict:
         return {"block_contacts": "box"}
     if variant == "fused_linalg":
         return {"linalg": "fused"}
-    if variant == "unpadded":
-        return {"dof_padding": "none"}
+    if variant in PADDINGS:
+        return {"dof_padding": PADDINGS[variant]}
     if variant in VARIANTS:
         return {}
     raise ValueError(

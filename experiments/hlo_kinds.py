@@ -13,8 +13,8 @@ the GPU measures what each kind costs (``experiments/gpu/run_contacts.sh``).
 Needs jax's CUDA plugin, e.g. a Python 3.12 venv with ``pip install "jax[cuda12]==0.11.2"
 mujoco-mjx==3.17.0 brax==0.14.2`` (the GPU image's jax), run from the repo root:
 
-    /path/to/venv/bin/python -m experiments.hlo_kinds --models ant,antpush,antpush:unpadded
-    /path/to/venv/bin/python -m experiments.hlo_kinds --program step --models antpush
+    /path/to/venv/bin/python -m experiments.hlo_kinds --models ant,antpush:padded,antpush:unpadded
+    /path/to/venv/bin/python -m experiments.hlo_kinds --program step --models antpush:padded
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ def program(spec: str, kind: str, envs_n: int, sharding):
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--models", default="ant,antpush,antpush:unpadded")
+    parser.add_argument("--models", default="ant,antpush:padded,antpush:unpadded")
     parser.add_argument("--program", default="solve", choices=PROGRAMS)
     parser.add_argument("--envs", type=int, default=4096)
     parser.add_argument("--out", type=Path, default=Path("results/bench"))

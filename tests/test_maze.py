@@ -103,29 +103,40 @@ def test_bad_layouts_and_physics_are_rejected():
         ant.Physics(wall_contacts="legs")
     with pytest.raises(ValueError, match="frame_skip must be >= 1"):
         ant.Physics(frame_skip=0)
-    with pytest.raises(ValueError, match=r"dof_padding 'on': allowed \('auto', 'none'\)"):
+    with pytest.raises(ValueError, match=r"dof_padding 'on': allowed \('auto', 'always', 'none'\)"):
         ant.Physics(dof_padding="on")
 
 
 def test_dof_padding_appends_one_inert_dof_that_changes_no_trajectory():
-    """``dof_padding="auto"``: one extra DOF exactly where nv divides the GPU warp (Push and
-    Fall, nv 16 → 17); in MuJoCo's C engine (float64) every other coordinate follows the
-    unpadded model's trajectory to rounding, and the padding stays at rest."""
-    assert [ant.padding_dofs(nv, "auto") for nv in (8, 14, 15, 16, 17, 32)] == [1, 0, 0, 1, 0, 1]
-    assert ant.padding_dofs(16, "none") == 0
+    """``dof_padding``: one extra DOF exactly where nv divides the GPU warp (Push and Fall,
+    nv 16 → 17), under "auto" on GPUs only; in MuJoCo's C engine (float64) every other
+    coordinate follows the unpadded model's trajectory to rounding, and the padding rests."""
+    rule = [ant.padding_dofs(nv, "always", "cpu") for nv in (8, 14, 15, 16, 17, 32)]
+    assert rule == [1, 0, 0, 1, 0, 1]
+    assert [ant.padding_dofs(16, "auto", p) for p in ("gpu", "cuda", "rocm", "cpu", "tpu")] == [
+        1,
+        1,
+        1,
+        0,
+        0,
+    ]
+    assert ant.padding_dofs(16, "none", "gpu") == 0
+    with pytest.raises(ValueError, match="dof_padding 'on': allowed"):
+        ant.padding_dofs(16, "on", "gpu")
     nvs = {
-        t: (envs.make(t).mj_model.nv, envs.make(t, dof_padding="none").mj_model.nv) for t in TASKS
+        t: [envs.make(t, dof_padding=p).mj_model.nv for p in ("always", "none", "auto")]
+        for t in TASKS
     }
-    assert nvs == {
-        "ant": (14, 14),
-        "antmaze": (14, 14),
-        "antmaze_large": (14, 14),
-        "antpush": (17, 16),
-        "antfall": (17, 16),
-        "antfourrooms": (14, 14),
+    assert nvs == {  # "auto" on this CPU: as written
+        "ant": [14, 14, 14],
+        "antmaze": [14, 14, 14],
+        "antmaze_large": [14, 14, 14],
+        "antpush": [17, 16, 16],
+        "antfall": [17, 16, 16],
+        "antfourrooms": [14, 14, 14],
     }
     for task in ("antpush", "antfall"):
-        padded = envs.make(task).mj_model
+        padded = envs.make(task, dof_padding="always").mj_model
         plain = envs.make(task, dof_padding="none").mj_model
         pad = padded.jnt_qposadr[padded.joint("dof_pad0").id]
         assert pad == 15 and padded.jnt_dofadr[padded.joint("dof_pad0").id] == 14  # after the ant
