@@ -158,9 +158,9 @@ def padding_dofs(nv: int, dof_padding: str, platform: str) -> int:
     faster). MJX's Newton solver is a long chain of reductions over the nv axis
     (``J @ qacc``, ``M @ x``, the line search's dot products) batched over thousands of
     envs, and at nv 16 Push's and Fall's solve took 2.4 × the plain ant's (nv 14) on the
-    H100 (BENCHMARKS.md). One more DOF (nv 17) keeps them loops, as at 14 or 15: a
+    H100 (BENCHMARKS.md). One more DOF (nv 17) keeps them loops, as at 14: a
     deviceless H100 compile of the solve (``experiments/hlo_kinds.py``) has 30 reduction
-    and 19 loop fusions at nv 16, 11–16 and 31–33 at nv 14, 15 and 17. XLA:CPU has no such
+    and 19 loop fusions at nv 16, 11–16 and 31–33 at nv 14 and 17. XLA:CPU has no such
     rule, so ``"auto"`` leaves CPU models as written."""
     if dof_padding not in DOF_PADDINGS:
         raise ValueError(f"dof_padding {dof_padding!r}: allowed {DOF_PADDINGS}")

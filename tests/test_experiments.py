@@ -243,7 +243,7 @@ def test_static_block_variant_keeps_geoms_and_drops_the_block_dofs():
     import envs
     from experiments import bench_contacts
 
-    env = envs.make("antpush")
+    env = envs.make("antpush", dof_padding="none")  # "auto" pads on GPUs
     static = bench_contacts.static_block_model(env.xml)
     assert (env.mj_model.nv, static.nv) == (16, 14)
     assert static.ngeom == env.mj_model.ngeom

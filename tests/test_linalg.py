@@ -101,7 +101,9 @@ def test_fused_newton_step_matches_mjx_on_ant_push_contacts(rollout, name):
 
     grad, mgrad, active = context("library")
     fused_grad, fused_mgrad, fused_active = context("fused")
-    assert mgrad.shape == (ROLLOUT_ENVS, 16) and active.sum(axis=1).min() >= 4  # in contact
+    # nv 16 (17 where envs.ant.padding_dofs pads: on GPUs)
+    assert mgrad.shape == (ROLLOUT_ENVS, r.env.mj_model.nv) and r.env.mj_model.nv in (16, 17)
+    assert active.sum(axis=1).min() >= 4  # in contact
     np.testing.assert_array_equal(fused_active, active)
     np.testing.assert_allclose(fused_grad, grad, rtol=1e-5, atol=1e-5)
     # per env, relative to its largest entry (Mgrad spans orders of magnitude across DOFs)

@@ -1,5 +1,6 @@
 """envs.maze and envs.ant: layouts, geometry, fused walls, and MJCF that MuJoCo's C engine loads."""
 
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -123,18 +124,17 @@ def test_dof_padding_appends_one_inert_dof_that_changes_no_trajectory():
     assert ant.padding_dofs(16, "none", "gpu") == 0
     with pytest.raises(ValueError, match="dof_padding 'on': allowed"):
         ant.padding_dofs(16, "on", "gpu")
-    nvs = {
-        t: [envs.make(t, dof_padding=p).mj_model.nv for p in ("always", "none", "auto")]
-        for t in TASKS
+    nvs = {t: [envs.make(t, dof_padding=p).mj_model.nv for p in ("always", "none")] for t in TASKS}
+    assert nvs == {
+        "ant": [14, 14],
+        "antmaze": [14, 14],
+        "antmaze_large": [14, 14],
+        "antpush": [17, 16],
+        "antfall": [17, 16],
+        "antfourrooms": [14, 14],
     }
-    assert nvs == {  # "auto" on this CPU: as written
-        "ant": [14, 14, 14],
-        "antmaze": [14, 14, 14],
-        "antmaze_large": [14, 14, 14],
-        "antpush": [17, 16, 16],
-        "antfall": [17, 16, 16],
-        "antfourrooms": [14, 14, 14],
-    }
+    on_gpu = jax.default_backend() in ant.GPU_PLATFORMS
+    assert envs.make("antpush").mj_model.nv == (17 if on_gpu else 16)  # the default, "auto"
     for task in ("antpush", "antfall"):
         padded = envs.make(task, dof_padding="always").mj_model
         plain = envs.make(task, dof_padding="none").mj_model

@@ -226,7 +226,7 @@ def test_top_down_view_matches_the_published_example_and_a_reference():
         ((2.2, 1.6), (-1.3, 0.0)),
     ):
         qpos = custom._qpos0.at[:2].set(jnp.asarray(torso))
-        qpos = qpos.at[15:17].set(jnp.asarray(block_shift))
+        qpos = qpos.at[np.asarray(custom._block_xy_dofs[0])].set(jnp.asarray(block_shift))
         block = [mz.cell_center(2, 2) + np.asarray(block_shift)]
         want = view_reference(walls, chasm, block, torso, 3.0)
         np.testing.assert_allclose(custom.top_down_view(qpos), want, atol=1e-5)
