@@ -32,6 +32,7 @@ AGENTS = (*HIERARCHICAL, "sac", "td3")
 NO_IMAGE_TASKS = ("point", "pointmaze")  # point masses: no top-down view
 # The 7-DOF arms (issue #7): no x, y noise, random starts or top-down view; sparse reward.
 ARM_TASKS = ("reacher7dof", "pusher7dof")
+DOF_PADDINGS = ("auto", "always", "none")  # envs.ant.DOF_PADDINGS (config imports no envs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +46,9 @@ class EnvConfig:
     episode_length: int = 0  # 0: the task's own (500; FourRooms 1000)
     # pusher7dof only: the cylinder's density; 0: PETS' 1e-5 (docs/arm7dof.md: barely moves)
     object_density: float = 0.0
+    # Ant tasks only: envs.ant.Physics.dof_padding ("auto": one inert DOF on GPUs where nv
+    # divides the warp, Push and Fall; "always" resumes such a GPU run on the CPU; "none")
+    dof_padding: str = "auto"
 
     def options(self, task: str) -> dict:
         if task in ARM_TASKS:
@@ -57,6 +61,8 @@ class EnvConfig:
         opts = {"reward": self.reward, "xy_noise": self.xy_noise, "random_start": self.random_start}
         if task not in NO_IMAGE_TASKS:
             opts["image"] = self.image
+            if self.dof_padding != "auto":
+                opts["dof_padding"] = self.dof_padding
         if self.episode_length:
             opts["episode_length"] = self.episode_length
         return opts
@@ -205,6 +211,14 @@ class TrainConfig:
             raise ValueError(
                 f"env.object_density {self.env.object_density} for {self.task}: only "
                 "pusher7dof has an object; allowed: 0 (the task's own) or > 0 for pusher7dof"
+            )
+        if self.env.dof_padding not in DOF_PADDINGS:
+            raise ValueError(
+                f"env.dof_padding {self.env.dof_padding!r}; allowed: {', '.join(DOF_PADDINGS)}"
+            )
+        if self.task in (*NO_IMAGE_TASKS, *ARM_TASKS) and self.env.dof_padding != "auto":
+            raise ValueError(
+                f"env.dof_padding applies to the Ant tasks, not {self.task}; allowed: auto"
             )
         if self.env.reward not in ("dense", "sparse"):
             raise ValueError(f"env.reward {self.env.reward!r}; allowed: dense, sparse")

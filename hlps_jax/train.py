@@ -855,18 +855,22 @@ def _progress(enabled, total, done):
 
 def check_resumable(config: TrainConfig, run_dir: Path) -> None:
     """Raise ``ValueError`` if ``run_dir`` holds a run whose configuration differs from
-    ``config`` in anything but ``steps``."""
+    ``config`` in anything but how it runs: ``steps``, the time limit, the devices, and
+    ``env.dof_padding`` (an inert DOF: a GPU run of Push resumes on the CPU with
+    ``--env.dof-padding always``)."""
     path = run_dir / "config.json"
     if not path.exists():
         return
     with open(path) as f:
         saved = TrainConfig.from_dict(json.load(f))
     ignored = ("steps", "run", "runs_dir", "time_limit", "devices", "distributed")
+    ignored += ("env.dof_padding",)
     diff = [k for k in changed_fields(saved, config) if k not in ignored]
     if diff:
         raise ValueError(
             f"run {config.run_name!r} exists at {run_dir} with different {', '.join(diff)}; "
-            "allowed: the same options (any steps, time limit, devices) to resume, or a new --run"
+            "allowed: the same options (any steps, time limit, devices, env.dof_padding) to "
+            "resume, or a new --run"
         )
 
 

@@ -167,6 +167,8 @@ def test_changed_fields_lists_dotted_names_in_field_order():
         ("--num-envs 16 --buffer-size 20 --batch-size 8", "allowed: buffer_size >= 2 * num_envs"),
         ("--env.xy-noise=-0.5", ">= 0"),
         ("--task point --env.image true", "allowed: false"),
+        ("--env.dof-padding on", "env.dof_padding 'on'; allowed: auto, always, none"),
+        ("--task point --env.dof-padding always", "applies to the Ant tasks, not point"),
         ("--env.object-density 50", "only pusher7dof has an object"),
         ("--task pusher7dof --env.object-density=-1", "only pusher7dof has an object"),
         ("--env.random-start maybe", "expected true or false"),
@@ -218,7 +220,7 @@ def test_arm_tasks_take_only_their_own_env_options():
     cfg = preset("reacher7dof", "hlps")
     assert cfg.env.reward == "sparse" and cfg.steps == 5_000_000
     assert cfg.env.options("reacher7dof") == {"reward": "sparse"}
-    for bad in ({"image": True}, {"xy_noise": 0.0}):
+    for bad in ({"image": True}, {"xy_noise": 0.0}, {"dof_padding": "none"}):
         with pytest.raises(ValueError, match="reacher7dof"):
             with_overrides(cfg, {"env": bad}).validate()
     # The pusher's cylinder density reaches the env (0 keeps PETS' value).
@@ -231,3 +233,17 @@ def test_arm_tasks_take_only_their_own_env_options():
     cyl = env.mj_model.body("object").id
     pets = envs.make("pusher7dof").mj_model.body_mass[cyl]
     np.testing.assert_allclose(env.mj_model.body_mass[cyl] / pets, 50.0 / 1e-5, rtol=1e-6)
+
+
+def test_env_dof_padding_reaches_the_ant_tasks():
+    """``--env.dof-padding`` (envs.ant.Physics.dof_padding) is passed to the Ant tasks only
+    when it is not the default, and config's allowed values are the env's."""
+    import envs
+    from envs import ant
+    from hlps_jax import config
+
+    assert config.DOF_PADDINGS == ant.DOF_PADDINGS
+    assert "dof_padding" not in parse("--task antpush").env.options("antpush")
+    cfg = parse("--task antpush --env.dof-padding always")
+    assert cfg.env.options("antpush")["dof_padding"] == "always"
+    assert envs.make("antpush", **cfg.env.options("antpush")).mj_model.nv == 17

@@ -322,3 +322,21 @@ def test_seed_vmap_keeps_the_auto_reset_a_real_conditional():
 
     one, two = conditionals(1), conditionals(2)
     assert one == two == 3, (one, two)
+
+
+def test_resume_check_allows_another_dof_padding_only(tmp_path):
+    """``check_resumable``: a run resumes with another ``env.dof_padding`` (the same physics:
+    a GPU run of Push on the CPU) but not with another batch size; a config.json written
+    before the field existed reads as ``"auto"``."""
+    import json
+
+    from hlps_jax.config import preset, with_overrides
+    from hlps_jax.train import check_resumable
+
+    saved = preset("antpush", "hlps")
+    record = saved.to_dict()
+    del record["env"]["dof_padding"]  # an older run's config.json
+    (tmp_path / "config.json").write_text(json.dumps(record))
+    check_resumable(with_overrides(saved, {"env": {"dof_padding": "always"}}), tmp_path)
+    with pytest.raises(ValueError, match="with different batch_size; allowed: the same"):
+        check_resumable(with_overrides(saved, {"batch_size": 64}), tmp_path)
