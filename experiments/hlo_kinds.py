@@ -43,7 +43,6 @@ def fusion_kinds(hlo_text: str) -> dict[str, int]:
 def h100_sharding():
     """A replicated sharding on one compile-only H100 (no device needed). Raises
     ``RuntimeError`` naming the missing CUDA plugin."""
-    import jax  # noqa: F401
     from jax.experimental import topologies
     from jax.sharding import NamedSharding, PartitionSpec
 
