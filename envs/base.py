@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
 
 import jax
@@ -170,9 +171,28 @@ def physics_frames(
     (``jax.default_matmul_precision``), whatever the program's global default: the physics
     stays exact on accelerators (TF32 is XLA:GPU's default for float32) while the networks
     around it may run at the default. ``unroll``: :func:`rk4_unroll` (RK4 models only);
-    ``linalg``: :func:`mjx_linalg`."""
-    with jax.default_matmul_precision(precision), rk4_unroll(unroll), mjx_linalg(linalg):
-        return jax.lax.fori_loop(0, frames, lambda _, d: mjx.step(mjx_model, d), data)
+    ``linalg``: :func:`mjx_linalg`.
+
+    Traced once per process: the frames are a nested ``jax.jit`` of ``(mjx_model, data)``
+    per setting (:func:`_physics_program`), so JAX keeps their jaxpr (keyed by the model's
+    static structure and the arrays' shapes), and under ``vmap`` the batched jaxpr per batch
+    size. Every later program that steps an equal model (the trainer's evaluation beside its
+    training interval, an env built again) reuses them instead of running MJX's Python
+    again: ≈ 12 s of tracing per vmapped Ant step on this CPU, 0.1 s reused, 6 s at a new
+    batch size. XLA inlines the nested call; the compiled program's values are unchanged
+    (bit-identical, tested)."""
+    return _physics_program(int(frames), precision, int(unroll), linalg)(mjx_model, data)
+
+
+@functools.cache
+def _physics_program(frames: int, precision: str, unroll: int, linalg: str):
+    """The jitted ``(mjx_model, data) -> data`` of :func:`physics_frames`, one per setting."""
+
+    def run(mjx_model, data):
+        with jax.default_matmul_precision(precision), rk4_unroll(unroll), mjx_linalg(linalg):
+            return jax.lax.fori_loop(0, frames, lambda _, d: mjx.step(mjx_model, d), data)
+
+    return jax.jit(run)
 
 
 class GoalEnv(Env):

@@ -343,3 +343,60 @@ def test_rk4_unroll_changes_the_program_not_the_values():
     assert mjx_forward.jax is jax
     with pytest.raises(ValueError, match=r"rk4_unroll 4: allowed \(1, 2, 3\)"):
         envs.make("antmaze", rk4_unroll=4)
+
+
+EULER_TOY = """
+<mujoco><option timestep="0.01"/><worldbody>
+  <body pos="0 0 1"><joint type="hinge" axis="0 1 0"/>
+    <geom type="capsule" fromto="0 0 0 .5 0 0" size=".05" contype="0" conaffinity="0"/></body>
+  <body pos="2 0 1"><freejoint/><geom type="sphere" size=".1" contype="0" conaffinity="0"/></body>
+</worldbody></mujoco>
+"""
+
+
+def test_physics_is_traced_once_per_model_and_batch_size(monkeypatch):
+    """envs.base.physics_frames is a nested jit: a second program stepping an equal model
+    (built again) at the same batch size reuses the traced MJX physics (no ``mjx.step``
+    Python call), a new batch size reuses it too (only the batching is redone), and the
+    compiled program's values equal MJX's physics traced inline, bit for bit."""
+    import mujoco
+    from mujoco import mjx
+
+    from envs import base
+
+    calls = []
+    real_step = mjx.step
+    monkeypatch.setattr(mjx, "step", lambda m, d: calls.append(1) or real_step(m, d))
+    base._physics_program.cache_clear()  # a fresh nested jit: earlier tests' traces dropped
+
+    def model():  # a pendulum and a falling ball, Euler, no contacts: cheap to compile
+        return mjx.put_model(mujoco.MjModel.from_xml_string(EULER_TOY))
+
+    m1, m2 = model(), model()  # equal models, separate objects (two env builds)
+    data = mjx.make_data(m1)
+    batch = jax.tree.map(lambda x: jnp.stack([x] * 3), data.replace(qvel=jnp.arange(7.0) * 0.1))
+    batch = batch.replace(qvel=batch.qvel * jnp.arange(1.0, 4.0)[:, None])
+    frames = jax.jit(jax.vmap(lambda d: base.physics_frames(m1, d, 3, "highest")))
+    nested = frames(batch)
+    assert len(calls) == 1
+    # another program (a scan of two), the other model object: no new trace of the physics
+    twice = jax.jit(
+        lambda b: jax.lax.scan(
+            lambda c, _: (jax.vmap(lambda d: base.physics_frames(m2, d, 3, "highest"))(c), None),
+            b,
+            None,
+            length=2,
+        )[0]
+    )(batch)
+    assert len(calls) == 1
+    frames.lower(jax.tree.map(lambda x: x[:2], batch))  # batch size 2: no trace either
+    assert len(calls) == 1
+    with jax.default_matmul_precision("highest"):  # MJX's physics traced inline
+        inline = jax.jit(
+            jax.vmap(lambda d: jax.lax.fori_loop(0, 3, lambda _, d: real_step(m1, d), d))
+        )(batch)
+    for a, b in zip(jax.tree.leaves(nested), jax.tree.leaves(inline), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    again = frames(nested)  # 3 more frames from the nested result = the scan of two
+    np.testing.assert_array_equal(np.asarray(twice.qpos), np.asarray(again.qpos))
+    assert not np.array_equal(np.asarray(twice.qpos), np.asarray(nested.qpos))
