@@ -173,14 +173,16 @@ def physics_frames(
     around it may run at the default. ``unroll``: :func:`rk4_unroll` (RK4 models only);
     ``linalg``: :func:`mjx_linalg`.
 
-    Traced once per process: the frames are a nested ``jax.jit`` of ``(mjx_model, data)``
-    per setting (:func:`_physics_program`), so JAX keeps their jaxpr (keyed by the model's
-    static structure and the arrays' shapes), and under ``vmap`` the batched jaxpr per batch
-    size. Every later program that steps an equal model (the trainer's evaluation beside its
-    training interval, an env built again) reuses them instead of running MJX's Python
-    again: ≈ 12 s of tracing per vmapped Ant step on this CPU, 0.1 s reused, 6 s at a new
-    batch size. XLA inlines the nested call; the compiled program's values are unchanged
-    (bit-identical, tested)."""
+    Traced once per process: the frames are a nested ``jax.jit(..., inline=True)`` of
+    ``(mjx_model, data)`` per setting (:func:`_physics_program`), so JAX keeps their jaxpr
+    (keyed by the model's static structure and the arrays' shapes), and under ``vmap`` the
+    batched one per batch size. A later program that steps an equal model (the trainer's
+    evaluation beside its training interval, an env built again) reuses them instead of
+    running MJX's Python again: ≈ 8–12 s of tracing per vmapped Ant step on this CPU, 0.1 s
+    reused, 4–6 s at a new batch size. Inlined, the program is the one traced in place (the
+    same optimised HLO to a few instructions; with a plain nested jit XLA got 10 % more
+    instructions on the CPU and 2–3 % more fusions on an H100) and its values are
+    bit-identical (tested)."""
     return _physics_program(int(frames), precision, int(unroll), linalg)(mjx_model, data)
 
 
@@ -192,7 +194,7 @@ def _physics_program(frames: int, precision: str, unroll: int, linalg: str):
         with jax.default_matmul_precision(precision), rk4_unroll(unroll), mjx_linalg(linalg):
             return jax.lax.fori_loop(0, frames, lambda _, d: mjx.step(mjx_model, d), data)
 
-    return jax.jit(run)
+    return jax.jit(run, inline=True)
 
 
 class GoalEnv(Env):
