@@ -355,10 +355,10 @@ EULER_TOY = """
 
 
 def test_physics_is_traced_once_per_model_and_batch_size(monkeypatch):
-    """envs.base.physics_frames is a nested, inlined jit: a second program stepping an equal model
-    (built again) at the same batch size reuses the traced MJX physics (no ``mjx.step``
-    Python call), a new batch size reuses it too (only the batching is redone), and the
-    compiled program's values equal MJX's physics traced inline, bit for bit."""
+    """envs.base.physics_frames is a nested, inlined jit: a second program stepping an equal
+    model (built again) at the same batch size reuses the traced MJX physics (no
+    ``mjx.step`` Python call), a new batch size reuses it too (only the batching is redone),
+    and the compiled program's values equal MJX's physics traced in place, bit for bit."""
     import mujoco
     from mujoco import mjx
 
