@@ -178,7 +178,7 @@ def physics_frames(
     (keyed by the model's static structure and the arrays' shapes), and under ``vmap`` the
     batched one per batch size. A later program that steps an equal model (the trainer's
     evaluation beside its training interval, an env built again) reuses them instead of
-    running MJX's Python again: ≈ 8–12 s of tracing per vmapped Ant step on this CPU, 0.1 s
+    running MJX's Python again: ≈ 9–14 s of tracing per vmapped Ant step on this CPU, 0.1–0.4 s
     reused, 4–6 s at a new batch size. Inlined, the program is the one traced in place (the
     same optimised HLO to a few instructions; with a plain nested jit XLA got 10 % more
     instructions on the CPU and 2–3 % more fusions on an H100) and its values are
