@@ -354,7 +354,7 @@ EULER_TOY = """
 """
 
 
-def test_physics_is_traced_once_per_model_and_batch_size(monkeypatch):
+def test_physics_is_traced_once_per_model_and_batch_size(monkeypatch, request):
     """envs.base.physics_frames is a nested, inlined jit: a second program stepping an equal
     model (built again) at the same batch size reuses the traced MJX physics (no
     ``mjx.step`` Python call), a new batch size reuses it too (only the batching is redone),
@@ -368,6 +368,7 @@ def test_physics_is_traced_once_per_model_and_batch_size(monkeypatch):
     real_step = mjx.step
     monkeypatch.setattr(mjx, "step", lambda m, d: calls.append(1) or real_step(m, d))
     base._physics_program.cache_clear()  # a fresh nested jit: earlier tests' traces dropped
+    request.addfinalizer(base._physics_program.cache_clear)  # and none traced under the patch kept
 
     def model():  # a pendulum and a falling ball, Euler, no contacts: cheap to compile
         return mjx.put_model(mujoco.MjModel.from_xml_string(EULER_TOY))
