@@ -86,13 +86,38 @@ def transition(delta, amplitude, lengthscale) -> tuple[jax.Array, jax.Array]:
     decay = jnp.exp(-ld)
     a = _mat2(decay * (1.0 + ld), decay * delta, -decay * lam * ld, decay * (1.0 - ld))
     decay2 = jnp.square(decay)
-    ld2 = jnp.square(ld)
-    q00 = amplitude * (1.0 - decay2 * (1.0 + 2.0 * ld + 2.0 * ld2))
-    q01 = 2.0 * amplitude * lam * ld2 * decay2
-    q11 = amplitude * jnp.square(lam) * (1.0 - decay2 * (1.0 - 2.0 * ld + 2.0 * ld2))
-    # Round-off can make the tiny diagonal of Q negative when λΔ ≪ 1.
-    q = _mat2(jnp.maximum(q00, 0.0), q01, q01, jnp.maximum(q11, 0.0))
-    return a, q
+    y = 2.0 * ld  # Q in terms of y = 2λΔ: e^{−2λΔ} = e^{−y}
+    q00 = amplitude * _one_minus_exp_taylor2(y, decay2)
+    q01 = 2.0 * amplitude * lam * jnp.square(ld) * decay2
+    # 1 − e^{−y}(1 − y + y²/2) = (1 − e^{−y}) + e^{−y} y (1 − y/2): a sum of two positive
+    # terms while y < 2 (where Q₁₁ ≈ 2y·λ²γ² is small), so no cancellation.
+    q11 = amplitude * jnp.square(lam) * (-jnp.expm1(-y) + decay2 * y * (1.0 - 0.5 * y))
+    return a, _mat2(q00, q01, q01, q11)  # both diagonal entries ≥ 0 by construction
+
+
+# Below this y the series of :func:`_one_minus_exp_taylor2` is used: its first dropped term,
+# y¹²/12!, is 6y⁹/12! ≈ 1.3e-8 of the sum (≈ y³/6) at y = 1; above it the closed form loses
+# at most ≈ float32's ε / P(3, 1) ≈ 1e-6 relative (P(3, 1) = 0.080; 1.0e-6 measured).
+_SERIES_BELOW = 1.0
+
+
+def _one_minus_exp_taylor2(y, exp_minus_y):
+    """``1 − e^{−y}(1 + y + y²/2)`` (the regularised incomplete gamma P(3, y); Q₀₀/γ² with
+    y = 2λΔ) to float32 accuracy for every ``y ≥ 0``.
+
+    Written out, the difference cancels catastrophically for small y (the result is
+    ≈ y³/6): in float32 Q₀₀ was pure round-off below λΔ ≈ 1e-2 and Q came out indefinite.
+    For ``y < 1`` it is ``e^{−y} Σ_{n≥3} yⁿ/n!`` instead (the tail of e^{y}'s series,
+    summed to n = 11 by Horner's rule), with the series' argument masked so that neither
+    branch's gradient overflows."""
+    small = y < _SERIES_BELOW
+    ys = jnp.where(small, y, 0.0)
+    tail = jnp.ones_like(ys)
+    for n in range(11, 3, -1):  # 1 + y/4 (1 + y/5 (… (1 + y/11)))
+        tail = 1.0 + ys / n * tail
+    series = exp_minus_y * ys**3 / 6.0 * tail
+    closed = 1.0 - exp_minus_y * (1.0 + y + 0.5 * jnp.square(y))
+    return jnp.where(small, series, closed)
 
 
 def init(latent_dim: int, amplitude, lengthscale, batch_shape=(), dtype=None) -> KalmanState:

@@ -20,15 +20,16 @@ def sde(amplitude, lengthscale):
     return f, l_vec, 4.0 * lam**3 * amplitude
 
 
-def process_noise_ref(delta, amplitude, lengthscale):
-    """Q(Δ) = ∫₀^Δ e^{Fs} L q Lᵀ e^{Fᵀs} ds by adaptive quadrature (independent of P∞)."""
+def process_noise_ref(delta, amplitude, lengthscale, epsabs=1e-12):
+    """Q(Δ) = ∫₀^Δ e^{Fs} L q Lᵀ e^{Fᵀs} ds by adaptive quadrature (independent of P∞);
+    ``epsabs=0`` for a relative tolerance alone (Q₀₀ ∝ (λΔ)³ is tiny for short steps)."""
     f, l_vec, q = sde(amplitude, lengthscale)
 
     def integrand(s):
         e = expm(f * s) @ l_vec
         return q * e @ e.T
 
-    return quad_vec(integrand, 0.0, delta, epsabs=1e-12, epsrel=1e-10)[0]
+    return quad_vec(integrand, 0.0, delta, epsabs=epsabs, epsrel=1e-10)[0]
 
 
 def collinear_trajectory(rng, batch, t, d, dim=3):
@@ -52,6 +53,47 @@ def test_transition_matches_expm_and_quadrature(delta, amplitude, lengthscale):
         q, process_noise_ref(delta, amplitude, lengthscale), rtol=1e-4, atol=1e-5
     )
     assert np.all(np.linalg.eigvalsh(np.asarray(q, np.float64)) > -1e-6)
+
+
+@pytest.mark.parametrize("lam_delta", [1e-6, 1e-4, 3e-3, 0.05, 0.6, 3.0])
+def test_process_noise_keeps_float32_accuracy_for_short_steps(lam_delta):
+    """Every entry of Q to float32 precision relative to its own size, and Q positive
+    definite, down to λΔ = 1e-6: written out, Q₀₀ = γ²(1 − e^{−2λΔ}(1 + 2λΔ + 2λ²Δ²)) ≈
+    (4/3)γ²(λΔ)³ cancels to round-off in float32 (relative error 1.0 at λΔ = 3e-3, 4e4 at
+    1e-4) and Q came out indefinite."""
+    amplitude, lengthscale = 2.5, 0.4
+    delta = np.float32(lam_delta * lengthscale / np.sqrt(3.0))
+    _, q = kalman.transition(jnp.float32(delta), amplitude, lengthscale)
+    ref = process_noise_ref(np.float64(delta), amplitude, lengthscale, epsabs=0.0)
+    np.testing.assert_allclose(np.asarray(q, np.float64), ref, rtol=5e-6, atol=0)
+    assert np.all(np.linalg.eigvalsh(np.asarray(q, np.float64)) > 0)
+
+
+def test_float32_filter_follows_float64_over_many_short_steps():
+    """1000 steps of λΔ = 9e-5 (a long lengthscale, small moves), γ² = 20: the float32
+    filter stays within 1e-4 of a float64 NumPy filter (SciPy's expm and quadrature Q); with
+    Q₀₀ at round-off it had drifted 0.29 away."""
+    amplitude, lengthscale, noise, steps = 20.0, 200.0, 0.005, 1000
+    lam = np.sqrt(3.0) / lengthscale
+    delta = np.float32(9e-5 / lam)
+    rng = np.random.default_rng(0)
+    f = np.sin(np.arange(steps) / 100.0)[:, None] * [1.0, -2.0]
+    f = (f + 0.05 * rng.normal(size=(steps, 2))).astype(np.float32)
+    mean, var = kalman.filter(jnp.full(steps, delta), jnp.asarray(f), amplitude, lengthscale, noise)
+    drift, _, _ = sde(amplitude, lengthscale)
+    a = expm(drift * np.float64(delta))
+    q = process_noise_ref(np.float64(delta), amplitude, lengthscale, epsabs=0.0)
+    m, p = np.zeros((2, 2)), np.diag([amplitude, lam**2 * amplitude])
+    ref_mean, ref_var = [], []
+    for t in range(steps):
+        if t:
+            m, p = a @ m, a @ p @ a.T + q
+        gain = p[:, 0] / (p[0, 0] + noise)
+        m, p = m + np.outer(gain, f[t] - m[0]), p - np.outer(gain, p[0])
+        ref_mean.append(m[0].copy())
+        ref_var.append(p[0, 0])
+    np.testing.assert_allclose(mean, np.array(ref_mean), rtol=0, atol=1e-4)
+    np.testing.assert_allclose(var, np.array(ref_var), rtol=1e-3)
 
 
 def test_stationary_covariance_is_the_lyapunov_solution_not_the_paper_typo():
