@@ -52,7 +52,9 @@ from hlps_jax.objective import adjacency_loss, hlps_loss, lesson_terms
 from hlps_jax.sac import SACConfig
 from hlps_jax.types import Transition
 
-FAR = 1.0e4  # masked window states are moved this far apart: their kernel entries are exactly 0
+# Masked window states are moved at least this far apart: their kernel entries are below
+# 4e-36·γ² at every allowed ℓ (≤ 10e³ ≈ 201), 0 to float32 rounding beside the diagonal.
+FAR = 1.0e4
 
 
 CHOICES = types.MappingProxyType(
@@ -562,7 +564,7 @@ class HLPSAgent:
           prefix: the T − 1 states before the target ``[..., T−1, S]`` (oldest first).
           flags: ``[..., T−1]``, 1 where an episode ended between that prefix state and the
             target; such states (and all older ones) are left out of the window (moved
-            ``FAR`` apart, so their kernel entries are exactly 0).
+            ``FAR`` apart, so their kernel entries vanish to float32 rounding).
           target: ``[..., S]``.
 
         Returns:
