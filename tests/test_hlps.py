@@ -325,6 +325,32 @@ def test_rollout_latents_are_the_kalman_filter_of_each_episode(agent_rollout):
         )
 
 
+@pytest.mark.parametrize("lengthscale", [0.5, 10.0, 5000.0])
+def test_window_latent_leaves_out_states_before_an_episode_end(lengthscale):
+    """Eq. batch over a stored state's window: prefix states on the far side of an episode
+    end (and all older ones) are left out, whatever the GP's lengthscale: the latent equals a
+    float64 posterior over the kept states alone. (Masked states were once moved a fixed 1e4
+    apart, which left them correlated at ℓ = 5000: k = 0.14 γ².)"""
+    from hlps_jax.gp import GPParams
+
+    agent = HLPSAgent(small_config(), state_size=3, goal_dim=2, action_size=2)
+    state = agent.create(jax.random.PRNGKey(1))
+    gp = GPParams.create(2.0, lengthscale, 0.01)
+    rng = np.random.default_rng(4)
+    x = rng.normal(scale=3.0, size=(3, T, 3)).astype(np.float32)  # 3 windows of T states
+    flags = np.array([[0, 0], [1, 0], [0, 1]], np.float32)  # kept: all, last 2, target only
+    z, _ = agent.window_latent(
+        state.encoder_params, gp, jnp.asarray(x[:, :-1]), jnp.asarray(flags), jnp.asarray(x[:, -1])
+    )
+    amp, ell, noise = (float(v) for v in gp.positive())
+    for w, kept in enumerate((3, 2, 1)):
+        xs = x[w, -kept:].astype(np.float64)
+        f = np.asarray(agent.encode(state.encoder_params, jnp.asarray(x[w, -kept:])), np.float64)
+        np.testing.assert_allclose(
+            z[w], posterior_last(xs, f, amp, ell, noise), rtol=1e-4, atol=1e-5
+        )
+
+
 def test_online_latent_equals_the_batch_posterior_of_the_prefix_in_1d():
     agent = HLPSAgent(small_config(), state_size=1, goal_dim=1, action_size=1)
     state = agent.create(jax.random.PRNGKey(0))

@@ -52,9 +52,10 @@ from hlps_jax.objective import adjacency_loss, hlps_loss, lesson_terms
 from hlps_jax.sac import SACConfig
 from hlps_jax.types import Transition
 
-# Masked window states are moved at least this far apart: their kernel entries are below
-# 4e-36·γ² at every allowed ℓ (≤ 10e³ ≈ 201), 0 to float32 rounding beside the diagonal.
-FAR = 1.0e4
+# Masked window states are moved at least FAR + FAR_LENGTHSCALES·ℓ apart (from each other and
+# from the kept ones): FAR dwarfs any state distance, and at 100 lengthscales the Matérn-3/2
+# correlation is (1 + 173)e^{−173} ≈ 1e-73, 0 in float32, whatever ℓ the GP has learnt.
+FAR, FAR_LENGTHSCALES = 1.0e4, 100.0
 
 
 CHOICES = types.MappingProxyType(
@@ -564,7 +565,7 @@ class HLPSAgent:
           prefix: the T − 1 states before the target ``[..., T−1, S]`` (oldest first).
           flags: ``[..., T−1]``, 1 where an episode ended between that prefix state and the
             target; such states (and all older ones) are left out of the window (moved
-            ``FAR`` apart, so their kernel entries vanish to float32 rounding).
+            ``FAR + FAR_LENGTHSCALES·ℓ`` apart, so their kernel entries are 0 in float32).
           target: ``[..., S]``.
 
         Returns:
@@ -580,9 +581,11 @@ class HLPSAgent:
         )
         f = self.encode(encoder_params, x)
         t = x.shape[-2]
-        shift = (1.0 - keep) * FAR * (1.0 + jnp.arange(t, dtype=x.dtype))
+        amp, ell, noise = gp.positive()
+        far = FAR + FAR_LENGTHSCALES * jax.lax.stop_gradient(ell)
+        shift = (1.0 - keep) * far * (1.0 + jnp.arange(t, dtype=x.dtype))
         x_far = x.at[..., 0].add(shift)
-        z, _ = batch_posterior(x_far, f, *gp.positive())
+        z, _ = batch_posterior(x_far, f, amp, ell, noise)
         return z[..., -1, :], f[..., -1, :]
 
     # --- rollout -------------------------------------------------------------------------
