@@ -59,8 +59,10 @@ class AntMazeEnv(MjxGoalEnv):
       xy_noise: σ of the Gaussian noise added to the torso x, y after every control step (0.1
         in the paper's main tables, 0 for deterministic, 0.15 for the sweep). A noise step
         that would put the torso centre inside a wall cell is reverted.
-      random_start: training resets start the torso uniformly in a free cell (paper §5.1
-        item 4); otherwise at the robot cell (the origin). Goals always resample uniformly
+      random_start: training resets start the torso in a uniformly drawn free cell (paper
+        §5.1 item 4), uniformly within ±(S/2 − 1.2) of its centre so that the legs start
+        clear of the walls (±0.8 at scaling 4; at scaling 2, FourRooms, the centre itself);
+        otherwise at the robot cell (the origin). Goals always resample uniformly
         over the free cells at training resets; :meth:`reset_eval` uses the fixed start and
         ``eval_goal``.
       image: zero x, y and append the robot-centred 5×5×3 top-down view.
@@ -265,7 +267,13 @@ class AntMazeEnv(MjxGoalEnv):
     def top_down_view(self, qpos: jax.Array) -> jax.Array:
         """The robot-centred 5×5×3 view (walls, chasms, movable blocks), each entry the
         fractional overlap of cell-sized squares, translation only (rllab/HIRO). ``[5, 5, 3]``;
-        row index grows with y, column with x, the robot in cell (2, 2)."""
+        row index grows with y, column with x, the robot in cell (2, 2).
+
+        Departure from the official splatting (HIRO/LESSON/HLPS ``get_top_down_view``): it
+        takes a view coordinate's integer part with ``int()`` (toward zero) but its fraction
+        with ``% 1`` (floor), so an object 2.5–3.5 cells below or left of the robot (view
+        coordinate in (−1, 0)) is drawn in row/column 0 as if a cell nearer. Here the
+        overlap is exact: such an object only reaches the view by its true overlap."""
         s = self.maze.scaling
         offsets = jnp.arange(VIEW, dtype=jnp.float32) - VIEW // 2
 

@@ -180,7 +180,9 @@ def test_eval_goals_starts_and_episode_lengths(name):
 
 
 def view_reference(walls_xy, chasm_xy, block_xy, torso_xy, s):
-    """The rllab/HIRO splatting, written as the official code does it (row, col, fractions)."""
+    """The rllab/HIRO splatting (row, col, fractions), written independently, with floor
+    for the integer part where the official code's ``int()`` truncates toward zero (its
+    fold-in of objects just outside the view, a bug not copied: see ``top_down_view``)."""
     view = np.zeros((5, 5, 3))
     for ch, objects in enumerate((walls_xy, chasm_xy, block_xy)):
         for ox, oy in objects:
