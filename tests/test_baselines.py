@@ -190,6 +190,23 @@ def test_hrac_pairs_are_drawn_uniformly_from_visited_cells():
     np.testing.assert_allclose(counts / pairs.size, 0.25, atol=0.01)
 
 
+def test_hrac_keys_repeat_no_split_of_the_same_key():
+    """HRAC's adjacency pairs (and its network's init) fold ADJACENCY_SALT into a key that
+    SAC (or create) also splits: the salted key must be none of the split keys. fold_in(k, 1)
+    is split(k)[1] (SAC's actor-noise key), which had drawn HRAC's pairs from the same bits."""
+    from hlps_jax.agents.hlps import ADJACENCY_SALT
+
+    for seed in range(3):
+        k = jax.random.PRNGKey(seed)
+        salted = np.asarray(jax.random.key_data(jax.random.fold_in(k, ADJACENCY_SALT)))
+        splits = [
+            np.asarray(jax.random.key_data(s)) for n in (2, 3, 4) for s in jax.random.split(k, n)
+        ]
+        assert not any(np.array_equal(salted, s) for s in splits)
+    k = jax.random.PRNGKey(0)  # the old constant did repeat one (so this check can fail)
+    assert np.array_equal(jax.random.fold_in(k, 1), jax.random.split(k)[1])
+
+
 def test_adjacency_loss_matches_numpy(rng):
     a, b = rng.normal(size=(2, 32, 5)).astype(np.float32)
     label = rng.integers(0, 2, 32)

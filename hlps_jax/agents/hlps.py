@@ -56,6 +56,9 @@ from hlps_jax.types import Transition
 # from the kept ones): FAR dwarfs any state distance, and at 100 lengthscales the Matérn-3/2
 # correlation is (1 + 173)e^{−173} ≈ 1e-73, 0 in float32, whatever ℓ the GP has learnt.
 FAR, FAR_LENGTHSCALES = 1.0e4, 100.0
+# HRAC's adjacency keys fold this into a key that is also split: fold_in(k, i) equals
+# split(k)[i] for small i, so a small constant would repeat another draw's random bits.
+ADJACENCY_SALT = 0xAD7AC
 
 
 CHOICES = types.MappingProxyType(
@@ -504,7 +507,8 @@ class HLPSAgent:
         enc_tx, gp_tx = self._optimizers()
         adjacency = explore = None
         if cfg.adjacency_coeff > 0:
-            params = self.adjacency_net.init(jax.random.fold_in(key, 1), jnp.zeros((1, 2)))
+            init_key = jax.random.fold_in(key, ADJACENCY_SALT)  # not a split of key (k_low)
+            params = self.adjacency_net.init(init_key, jnp.zeros((1, 2)))
             cells = cfg.adjacency_cells**2
             adjacency = AdjacencyState(
                 params=params,
@@ -1085,8 +1089,9 @@ class HLPSAgent:
                 out["repr_loss"] = loss
                 out["latent_k_distance"] = scale  # the latent's scale (Eq. objective has none)
             if adj is not None:
+                # not fold_in(k, 1): that is split(k)[1], the key of SAC's actor noise above
                 loss, grads = jax.value_and_grad(self.adjacency_batch_loss)(
-                    adj.params, adj, jax.random.fold_in(k, 1)
+                    adj.params, adj, jax.random.fold_in(k, ADJACENCY_SALT)
                 )
                 upd, opt = adj_tx.update(grads, adj.opt, adj.params)
                 adj = adj.replace(params=optax.apply_updates(adj.params, upd), opt=opt)
