@@ -24,12 +24,14 @@ class Checkpointer:
     """``save(step, state, meta)`` / ``restore(like) → (state, meta)`` under ``directory``,
     keeping the ``max_to_keep`` newest steps."""
 
-    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2):
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2, create: bool = True):
+        """``create=False`` for a reader (evaluation, ``--init-from``): no empty folder is
+        made in a run that has none."""
         self.directory = os.path.abspath(os.fspath(directory))
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=max_to_keep, enable_async_checkpointing=False, create=True
+                max_to_keep=max_to_keep, enable_async_checkpointing=False, create=create
             ),
         )
 
@@ -137,3 +139,11 @@ class Checkpointer:
                     f"{x.shape} {x.dtype}: the run's configuration changed"
                 )
         return jax.tree.unflatten(treedef, values), dict(restored.meta)
+
+
+def latest_step(directory: str | os.PathLike) -> int | None:
+    """The newest saved step under ``directory``, or ``None`` (also when it does not exist),
+    creating nothing."""
+    if not os.path.isdir(directory):
+        return None
+    return Checkpointer(directory, create=False).latest_step()

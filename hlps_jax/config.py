@@ -436,8 +436,31 @@ def _parse_ints(text: str) -> tuple[int, ...]:
         ) from None
 
 
+def _parse_floats(length: int):
+    """A parser of ``length`` comma-separated finite floats (a ``tuple[float, float]`` field)."""
+
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(t) for t in text.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != length or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(
+                f"expected {length} comma-separated finite numbers, got {text!r}"
+            )
+        return values
+
+    parse.__name__ = f"{length} floats"
+    return parse
+
+
 def _parse_optional_float(text: str) -> float | None:
-    return None if text.lower() == "none" else float(text)
+    if text.lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or none, got {text!r}") from None
 
 
 def _converter(hint):
@@ -451,6 +474,9 @@ def _converter(hint):
         return str, "STR"
     origin = typing.get_origin(hint)
     if origin is tuple:
+        args = typing.get_args(hint)
+        if args and all(a is float for a in args):  # tuple[float, float]: a fixed length
+            return _parse_floats(len(args)), ",".join(["FLOAT"] * len(args))
         return _parse_ints, "INTS"
     if origin in (typing.Union, types.UnionType) and float in typing.get_args(hint):
         return _parse_optional_float, "FLOAT|none"
@@ -477,7 +503,10 @@ def _add_flags(parser, cls, prefix=""):
 
 
 def make_parser(prog: str = "python -m hlps_jax.train") -> argparse.ArgumentParser:
-    parser = _OneLineParser(prog=prog, description="Train an agent on an MJX task.")
+    # allow_abbrev=False: a misspelt or shortened option is an error, not another option
+    parser = _OneLineParser(
+        prog=prog, description="Train an agent on an MJX task.", allow_abbrev=False
+    )
     _add_flags(parser, TrainConfig)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser

@@ -14,7 +14,6 @@ the path so far), which works everywhere.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -22,22 +21,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hlps_jax.checkpoint import Checkpointer
-from hlps_jax.config import TrainConfig
+from hlps_jax.checkpoint import Checkpointer, latest_step
 
 
 def load(run_dir: Path):
     """``(config, programs, state, env_steps)`` of the latest checkpoint in ``run_dir``."""
-    from hlps_jax.train import Programs
+    from hlps_jax.train import Programs, _read_config
 
     if not (run_dir / "config.json").exists():
         raise ValueError(f"no run at {run_dir} (config.json missing)")
-    with open(run_dir / "config.json") as f:
-        config = TrainConfig.from_dict(json.load(f))
-    ckpt = Checkpointer(run_dir / "checkpoints")
-    step = ckpt.latest_step()
+    config = _read_config(run_dir / "config.json")
+    step = latest_step(run_dir / "checkpoints")
     if step is None:
         raise ValueError(f"run {run_dir} has no checkpoint yet")
+    ckpt = Checkpointer(run_dir / "checkpoints", create=False)
     programs = Programs(config)
     state, meta = ckpt.restore(jax.eval_shape(programs.init, jax.random.PRNGKey(0)), step)
     return config, programs, jax.device_put(state), int(meta["env_steps"])

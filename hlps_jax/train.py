@@ -50,7 +50,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from hlps_jax import replay
 from hlps_jax.agents import FlatAgent, HLPSAgent
-from hlps_jax.checkpoint import Checkpointer
+from hlps_jax.checkpoint import Checkpointer, latest_step
 from hlps_jax.config import (
     HIERARCHICAL,
     TrainConfig,
@@ -742,18 +742,16 @@ def check_init_from(config: TrainConfig):
         raise ValueError(
             f"init_from {config.init_from!r}: no run at {source} (config.json missing)"
         )
-    with open(source / "config.json") as f:
-        src_cfg = TrainConfig.from_dict(json.load(f))
+    src_cfg = _read_config(source / "config.json")
     if src_cfg.agent not in HIERARCHICAL:
         raise ValueError(
             f"init_from {config.init_from!r} is a {src_cfg.agent} run; allowed: a run of "
             f"{', '.join(HIERARCHICAL)}"
         )
-    ckpt = Checkpointer(source / "checkpoints")
-    step = ckpt.latest_step()
+    step = latest_step(source / "checkpoints")
     if step is None:
         raise ValueError(f"init_from {config.init_from!r}: no checkpoint in {source}")
-    return src_cfg, ckpt, step
+    return src_cfg, Checkpointer(source / "checkpoints", create=False), step
 
 
 def transfer(programs: Programs, state: TrainState, config: TrainConfig) -> TrainState:
@@ -853,16 +851,29 @@ def _progress(enabled, total, done):
     return _Bar(total, done) if enabled else None
 
 
+def _read_config(path: Path) -> TrainConfig:
+    """A run's saved ``config.json``; ``ValueError`` naming the file if it is unreadable."""
+    try:
+        with open(path) as f:
+            return TrainConfig.from_dict(json.load(f))
+    except (OSError, ValueError, TypeError, KeyError) as err:
+        raise ValueError(
+            f"{path} is not a readable run configuration ({err}); allowed: the config.json "
+            "a run wrote (restore it, or start a new --run)"
+        ) from None
+
+
 def check_resumable(config: TrainConfig, run_dir: Path) -> None:
     """Raise ``ValueError`` if ``run_dir`` holds a run whose configuration differs from
     ``config`` in anything but how it runs: ``steps``, the time limit, the devices, and
     ``env.dof_padding`` (an inert DOF: a GPU run of Push resumes on the CPU with
-    ``--env.dof-padding always``)."""
+    ``--env.dof-padding always``). A run without a checkpoint has nothing to resume (it
+    starts over, its config.json and metrics rewritten), so any configuration may take it
+    over: e.g. a corrected ``--init-from`` after a source that did not fit."""
     path = run_dir / "config.json"
-    if not path.exists():
+    if not path.exists() or latest_step(run_dir / "checkpoints") is None:
         return
-    with open(path) as f:
-        saved = TrainConfig.from_dict(json.load(f))
+    saved = _read_config(path)
     ignored = ("steps", "run", "runs_dir", "time_limit", "devices", "distributed")
     ignored += ("env.dof_padding",)
     diff = [k for k in changed_fields(saved, config) if k not in ignored]
@@ -905,8 +916,8 @@ def main(argv=None) -> int:
         if config.distributed:
             init_distributed()
         check_resumable(config, run_dir)
-        if config.init_from:
-            check_init_from(config)
+        if config.init_from and latest_step(run_dir / "checkpoints") is None:
+            check_init_from(config)  # resuming needs no source: the checkpoint holds it all
         env = make_env(config)
         train = make_train(config, env)
     except ValueError as err:

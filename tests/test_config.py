@@ -61,6 +61,9 @@ def test_optional_float_and_int_list_flags():
     assert config.sac.target_entropy == -3.5
     assert config.td3.hidden == (16,) and isinstance(config.td3.hidden, tuple)
     assert config.agent == "td3"
+    # a pair of floats (it was parsed as integers, so its default's form was refused)
+    config = parse("--agent hess --hlps.hess-stability 0.001,0.1")
+    assert config.hlps.hess_stability == (0.001, 0.1)
 
 
 def test_point_preset_applied_before_flags():
@@ -182,6 +185,11 @@ def test_changed_fields_lists_dotted_names_in_field_order():
         ("--agent td3 --td3.policy-delay 0", ">= 1"),
         ("--run a/b", "allowed a plain directory name"),
         ("--num-envs many", "invalid int value"),
+        ("--hlps.hess-stability 0.1", "expected 2 comma-separated finite numbers, got '0.1'"),
+        ("--hlps.hess-stability nan,1", "expected 2 comma-separated finite numbers"),
+        ("--agent hess --hlps.hess-explore-start=-5", "hlps.hess_explore_start must be >= 0"),
+        ("--sac.target-entropy abc", "expected a number or none, got 'abc'"),
+        ("--step 10", "unrecognized arguments: --step 10"),  # no prefix matching of --steps
     ],
 )
 def test_invalid_values_exit_2_with_one_line(argv, allowed, capsys):

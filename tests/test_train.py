@@ -330,6 +330,7 @@ def test_resume_check_allows_another_dof_padding_only(tmp_path):
     before the field existed reads as ``"auto"``."""
     import json
 
+    from hlps_jax.checkpoint import Checkpointer
     from hlps_jax.config import preset, with_overrides
     from hlps_jax.train import check_resumable
 
@@ -337,6 +338,60 @@ def test_resume_check_allows_another_dof_padding_only(tmp_path):
     record = saved.to_dict()
     del record["env"]["dof_padding"]  # an older run's config.json
     (tmp_path / "config.json").write_text(json.dumps(record))
+    other = with_overrides(saved, {"batch_size": 64})
+    check_resumable(other, tmp_path)  # no checkpoint yet: nothing to resume, any config
+    Checkpointer(tmp_path / "checkpoints").save(8, {"x": np.zeros(2)}, {"env_steps": 8})
     check_resumable(with_overrides(saved, {"env": {"dof_padding": "always"}}), tmp_path)
     with pytest.raises(ValueError, match="with different batch_size; allowed: the same"):
-        check_resumable(with_overrides(saved, {"batch_size": 64}), tmp_path)
+        check_resumable(other, tmp_path)
+
+
+def test_a_transfer_run_resumes_without_its_source_and_bad_configs_are_named(tmp_path, capsys):
+    """``--init-from`` is read once, before the first checkpoint: a run that has one resumes
+    with the same command after its source is gone (the source was checked every time), and
+    a failed transfer (config.json written, no checkpoint) does not block a corrected
+    ``--init-from``. A damaged config.json is named in the error. Nothing compiles: the
+    trainer is replaced by a stub once the checks have passed."""
+    import shutil
+
+    from hlps_jax.config import preset
+
+    runs = tmp_path / "runs"
+    (runs / "xfer").mkdir(parents=True)
+    cfg = with_overrides(preset("point", "hlps"), {"init_from": "gone", "run": "xfer"})
+    (runs / "xfer" / "config.json").write_text(json.dumps(cfg.to_dict()))
+    argv = ["--task", "point", "--agent", "hlps", "--run", "xfer", "--runs-dir", str(runs)]
+    reached = []
+
+    def stub(config, env):
+        def run(run_dir, progress):
+            reached.append(config.init_from)
+
+        run.stopped_early = False
+        return run
+
+    def save(path, step):
+        checkpoint.Checkpointer(path).save(step, {"x": np.zeros(2)}, {"env_steps": step})
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train, "make_train", stub)
+        # no checkpoint yet: the source is checked, and a corrected one replaces it
+        assert train.main([*argv, "--init-from", "gone"]) == 2
+        assert "init_from 'gone': no run at" in capsys.readouterr().err
+        src = with_overrides(preset("point", "hlps"), {"run": "src"})
+        (runs / "src").mkdir()
+        (runs / "src" / "config.json").write_text(json.dumps(src.to_dict()))
+        save(runs / "src" / "checkpoints", 4)
+        assert train.main([*argv, "--init-from", "src"]) == 0 and reached == ["src"]
+        # a checkpoint of its own: the same command resumes with the source gone
+        (runs / "xfer" / "config.json").write_text(
+            json.dumps(with_overrides(cfg, {"init_from": "src"}).to_dict())
+        )
+        save(runs / "xfer" / "checkpoints", 8)
+        shutil.rmtree(runs / "src")
+        assert train.main([*argv, "--init-from", "src"]) == 0 and reached == ["src", "src"]
+        capsys.readouterr()
+        (runs / "xfer" / "config.json").write_text("{not json")
+        assert train.main([*argv, "--init-from", "src"]) == 2
+    err = capsys.readouterr().err
+    assert f"{runs / 'xfer' / 'config.json'} is not a readable run configuration" in err, err

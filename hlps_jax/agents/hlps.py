@@ -233,6 +233,15 @@ class HLPSConfig:
             )
         if self.high_random_steps < 0:
             raise ValueError(f"hlps.high_random_steps must be >= 0, got {self.high_random_steps}")
+        for name in ("hess_stability_switch", "hess_explore_start"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"hlps.{name} must be >= 0, got {getattr(self, name)}")
+        stab = tuple(self.hess_stability)
+        if len(stab) != 2 or not all(math.isfinite(w) and w >= 0 for w in stab):
+            raise ValueError(
+                "hlps.hess_stability must be two finite weights >= 0 (before, after "
+                f"hess_stability_switch), got {self.hess_stability}"
+            )
         if not self.encoder_hidden or min(self.encoder_hidden) < 1:
             raise ValueError(
                 f"hlps.encoder_hidden must be positive widths, got {self.encoder_hidden}"
