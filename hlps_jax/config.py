@@ -173,6 +173,13 @@ class TrainConfig:
         for name in ("steps", "seeds", "num_envs", "batch_size", "eval_every", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        # The compiled loop counts env steps (step × num_envs) in int32.
+        if (self.train_steps + self.interval_steps) * self.num_envs >= 2**31:
+            raise ValueError(
+                f"steps {self.steps} (with eval_every {self.eval_every}) overflows the int32 "
+                f"env-step counter; allowed: steps + eval_every < 2**31 - {self.num_envs} "
+                "per seed (about 2.1e9)"
+            )
         if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):
             raise ValueError(f"devices {self.devices!r}; allowed: 'all' or an integer >= 1")
         if self.devices.isdigit():

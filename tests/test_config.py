@@ -190,6 +190,7 @@ def test_changed_fields_lists_dotted_names_in_field_order():
         ("--agent hess --hlps.hess-explore-start=-5", "hlps.hess_explore_start must be >= 0"),
         ("--sac.target-entropy abc", "expected a number or none, got 'abc'"),
         ("--step 10", "unrecognized arguments: --step 10"),  # no prefix matching of --steps
+        ("--steps 100000000000", "overflows the int32 env-step counter"),
     ],
 )
 def test_invalid_values_exit_2_with_one_line(argv, allowed, capsys):
