@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import sys
 import types
@@ -177,8 +178,8 @@ class TrainConfig:
         if (self.train_steps + self.interval_steps) * self.num_envs >= 2**31:
             raise ValueError(
                 f"steps {self.steps} (with eval_every {self.eval_every}) overflows the int32 "
-                f"env-step counter; allowed: steps + eval_every < 2**31 - {self.num_envs} "
-                "per seed (about 2.1e9)"
+                "env-step counter; allowed: steps + eval_every below 2**31 (about 2.1e9) "
+                "env steps per seed"
             )
         if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):
             raise ValueError(f"devices {self.devices!r}; allowed: 'all' or an integer >= 1")
@@ -418,6 +419,18 @@ def changed_fields(a, b, prefix="") -> list[str]:
     return out
 
 
+def read_config(path) -> TrainConfig:
+    """A run's saved ``config.json``; ``ValueError`` naming the file if it is unreadable."""
+    try:
+        with open(path) as f:
+            return TrainConfig.from_dict(json.load(f))
+    except (OSError, ValueError, TypeError, KeyError) as err:
+        raise ValueError(
+            f"{path} is not a readable run configuration ({err}); allowed: the config.json "
+            "a run wrote (restore it, or start a new --run)"
+        ) from None
+
+
 # --- command line ----------------------------------------------------------------------
 class _OneLineParser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit status 2, nothing written
@@ -457,7 +470,6 @@ def _parse_floats(length: int):
             )
         return values
 
-    parse.__name__ = f"{length} floats"
     return parse
 
 

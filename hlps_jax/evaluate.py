@@ -22,15 +22,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from hlps_jax.checkpoint import Checkpointer, latest_step
+from hlps_jax.config import read_config
 
 
 def load(run_dir: Path):
     """``(config, programs, state, env_steps)`` of the latest checkpoint in ``run_dir``."""
-    from hlps_jax.train import Programs, _read_config
+    from hlps_jax.train import Programs
 
     if not (run_dir / "config.json").exists():
         raise ValueError(f"no run at {run_dir} (config.json missing)")
-    config = _read_config(run_dir / "config.json")
+    config = read_config(run_dir / "config.json")
     step = latest_step(run_dir / "checkpoints")
     if step is None:
         raise ValueError(f"run {run_dir} has no checkpoint yet")

@@ -57,6 +57,7 @@ from hlps_jax.config import (
     changed_fields,
     mesh_shape,
     parse_args,
+    read_config,
 )
 from hlps_jax.control import branch
 
@@ -742,7 +743,7 @@ def check_init_from(config: TrainConfig):
         raise ValueError(
             f"init_from {config.init_from!r}: no run at {source} (config.json missing)"
         )
-    src_cfg = _read_config(source / "config.json")
+    src_cfg = read_config(source / "config.json")
     if src_cfg.agent not in HIERARCHICAL:
         raise ValueError(
             f"init_from {config.init_from!r} is a {src_cfg.agent} run; allowed: a run of "
@@ -851,18 +852,6 @@ def _progress(enabled, total, done):
     return _Bar(total, done) if enabled else None
 
 
-def _read_config(path: Path) -> TrainConfig:
-    """A run's saved ``config.json``; ``ValueError`` naming the file if it is unreadable."""
-    try:
-        with open(path) as f:
-            return TrainConfig.from_dict(json.load(f))
-    except (OSError, ValueError, TypeError, KeyError) as err:
-        raise ValueError(
-            f"{path} is not a readable run configuration ({err}); allowed: the config.json "
-            "a run wrote (restore it, or start a new --run)"
-        ) from None
-
-
 def check_resumable(config: TrainConfig, run_dir: Path) -> None:
     """Raise ``ValueError`` if ``run_dir`` holds a run whose configuration differs from
     ``config`` in anything but how it runs: ``steps``, the time limit, the devices, and
@@ -873,7 +862,7 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
     path = run_dir / "config.json"
     if not path.exists() or latest_step(run_dir / "checkpoints") is None:
         return
-    saved = _read_config(path)
+    saved = read_config(path)
     ignored = ("steps", "run", "runs_dir", "time_limit", "devices", "distributed")
     ignored += ("env.dof_padding",)
     diff = [k for k in changed_fields(saved, config) if k not in ignored]
