@@ -13,15 +13,18 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 
 RESET_SALT = 0x5E7
+# info entries that describe the finished transition and so survive the reset on ``done``.
+FINISHED_TRANSITION_INFO = ("terminal",)
 
 
 class VmapAutoReset(Wrapper):
     """``reset(rng [N, 2]) → State [N]`` and ``step(State [N], action [N, A]) → State [N]``.
 
     On a step whose ``done`` is 1, the returned state is the new episode's first state
-    (new start, new goal), while ``reward``, ``done`` and ``metrics`` still describe the
-    finished transition and ``info["final_obs"]`` holds its last observation. On other
-    steps ``info["final_obs"]`` equals ``obs``.
+    (new start, new goal), while ``reward``, ``done``, ``metrics`` and, for envs that set it,
+    ``info["terminal"]`` (a true termination, which the learners turn into discount 0) still
+    describe the finished transition, and ``info["final_obs"]`` holds its last observation.
+    On other steps ``info["final_obs"]`` equals ``obs``.
     """
 
     def __init__(self, env: Env):
@@ -66,6 +69,9 @@ class VmapAutoReset(Wrapper):
             pipeline_state, obs, new_info = with_resets(stepped)
         new_info = dict(new_info)
         new_info["final_obs"] = stepped.obs
+        for key in FINISHED_TRANSITION_INFO:
+            if key in stepped.info:  # the fresh reset's value would hide the episode's end
+                new_info[key] = stepped.info[key]
         return stepped.replace(pipeline_state=pipeline_state, obs=obs, info=new_info)
 
 
