@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import time
 from pathlib import Path
 
 BASE_COLUMNS = (
@@ -26,7 +27,9 @@ class RunLog:
     """Appends evaluation rows to ``metrics.csv`` and TensorBoard (``tb/``).
 
     When a run resumes from a checkpoint at ``resume_env_steps``, rows written after that
-    checkpoint (by an interrupted process) are dropped first, so the CSV never repeats a step.
+    checkpoint (by an interrupted process) are dropped first, so the CSV never repeats a step;
+    the new TensorBoard file starts with a purge at ``resume_env_steps + 1``, so TensorBoard
+    likewise hides the interrupted process's later points.
     """
 
     def __init__(
@@ -52,7 +55,12 @@ class RunLog:
             os.replace(tmp, self.csv_path)
         from tensorboardX import SummaryWriter
 
-        self.tb = SummaryWriter(str(self.run_dir / "tb"))
+        purge = None if resume_env_steps is None else resume_env_steps + 1
+        # tensorboardX names files by the second and opens them "wb": the suffix keeps a
+        # writer opened within the same second (a quick resume) from truncating the last.
+        self.tb = SummaryWriter(
+            str(self.run_dir / "tb"), purge_step=purge, filename_suffix=f".{time.time_ns()}"
+        )
 
     def write(self, rows: list[dict]) -> None:
         with open(self.csv_path, "a", newline="") as f:
