@@ -55,8 +55,28 @@ def init(example, num_envs: int, capacity: int) -> ReplayState:
     return ReplayState(data=data, head=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
 
 
+def _check_item(state: ReplayState, item) -> None:
+    """Trace-time check: ``item`` has the buffer's tree and every leaf is ``[E, ...]`` with
+    the buffer's per-step shape (a smaller leaf would silently fill only part of a column)."""
+    if jax.tree.structure(item) != jax.tree.structure(state.data):
+        raise ValueError(
+            f"replay item's tree {jax.tree.structure(item)} is not the buffer's "
+            f"{jax.tree.structure(state.data)}"
+        )
+    for (path, buf), x in zip(
+        jax.tree.leaves_with_path(state.data), jax.tree.leaves(item), strict=True
+    ):
+        want = buf.shape[:1] + buf.shape[2:]
+        if jnp.shape(x) != want:
+            raise ValueError(
+                f"replay item leaf {jax.tree_util.keystr(path)} has shape {jnp.shape(x)}; "
+                f"allowed: {want} ([num_envs, *the example's shape])"
+            )
+
+
 def insert(state: ReplayState, item) -> ReplayState:
     """Write one step of every env: ``item`` leaves ``[E, ...]`` go to column ``head``."""
+    _check_item(state, item)
     data = jax.tree.map(
         lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x.astype(buf.dtype), state.head, 1),
         state.data,
@@ -76,6 +96,7 @@ def insert_if(state: ReplayState, item, pred: jax.Array) -> ReplayState:
     contents, and ``head``/``size`` advance by ``pred``. (A ``select`` between two whole
     buffers would copy the buffer every step.) The high level writes its segment
     transitions this way."""
+    _check_item(state, item)
     pred = jnp.asarray(pred, bool)
     old = jax.tree.map(
         lambda buf: jax.lax.dynamic_index_in_dim(buf, state.head, 1, False), state.data
@@ -97,7 +118,13 @@ def sample_indices(
 ) -> tuple[jax.Array, jax.Array]:
     """Uniform window starts: ``(env [B], offset [B])``, with ``offset`` counted from the
     oldest stored step, in ``[0, size − window]``. Requires ``size ≥ window`` (the caller's
-    warm-up guarantees it; otherwise offsets are clamped to 0)."""
+    warm-up guarantees it; otherwise offsets are clamped to 0). ``window`` above the
+    capacity raises: such a window would wrap onto itself."""
+    if not 1 <= window <= state.capacity:
+        raise ValueError(
+            f"window {window} does not fit a buffer of {state.capacity} steps per env; "
+            f"allowed: 1 <= window <= {state.capacity}"
+        )
     k_env, k_off = jax.random.split(key)
     env = jax.random.randint(k_env, (batch_size,), 0, state.num_envs)
     n_starts = jnp.maximum(state.size - window + 1, 1)

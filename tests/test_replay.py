@@ -55,6 +55,24 @@ def test_init_rejects_empty_buffers(bad):
         replay.init(EXAMPLE, *bad)
 
 
+def test_insert_rejects_items_that_would_fill_part_of_a_column():
+    state = replay.init(EXAMPLE, E, L)
+    short = item(0, num_envs=E - 1)  # one env too few: would write rows 0..E-2 only
+    with pytest.raises(ValueError, match=r"\['env'\] has shape \(2,\); allowed: \(3,\)"):
+        replay.insert(state, short)
+    thin = {**item(0), "x": np.zeros((E, 1), np.float32)}
+    with pytest.raises(ValueError, match=r"\['x'\] has shape \(3, 1\); allowed: \(3, 2\)"):
+        replay.insert_if(state, thin, True)
+    with pytest.raises(ValueError, match="tree"):
+        replay.insert(state, {"t": item(0)["t"]})
+
+
+def test_a_window_longer_than_the_buffer_is_refused():
+    state = filled(2)
+    with pytest.raises(ValueError, match=f"allowed: 1 <= window <= {L}"):
+        replay.sample_indices(state, jax.random.key(0), 4, window=L + 1)
+
+
 @pytest.mark.parametrize("n", [1, 5, L, L + 3, 3 * L + 1])
 def test_head_and_size_after_inserts(n):
     state = filled(n)
