@@ -1,15 +1,26 @@
 #!/usr/bin/env bash
-# GPU command for the task suite: bench-env at N = 4096, one task per program (each with the
-# plain-ant ceiling in the same run), then N = 1024 for antmaze; highest matmul precision
-# (physics). Partial results survive a time-out. JSON and logs under $OUT.
-# Usage on the device, from the repo root with .whl carried:  bash experiments/gpu/run_envs.sh
+# GPU command for the task suite (#3): bench-env at N = 4096, one task per program (each with
+# the plain-ant ceiling in the same run), then the small-N rows (N 1, 64, 1024) of antmaze;
+# highest matmul precision (physics). Every program has its own timeout, cut to what is left of
+# BUDGET (default 540 s, under the 600 s command cap), so partial results survive and the
+# command always returns; past 8 files, common.sh packs $OUT into results.tar.
+# Measured (H200, 2026-12-13): one task at N 4096 takes ≈ 110 s (compiles 30 + 46 s, then
+# 3 repeats of 20 steps of both programs), so five tasks need two commands:
+#   bash experiments/gpu/run_envs.sh                                   (antmaze push fall, small N)
+#   TASKS="antfourrooms antmaze_large" SMALL= bash experiments/gpu/run_envs.sh
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
-for task in antmaze antpush antfall antfourrooms; do
-  timeout 150 python3 -m experiments.bench_env --tasks $task --envs 4096 --steps 20 --repeats 3 \
-    --out "$OUT" --tag "$task-n4096" > "$OUT/bench_env_$task.log" 2>&1
-  grep -v -i warp "$OUT/bench_env_$task.log" | tail -4
+STEP_TIMEOUT=${STEP_TIMEOUT:-150}
+bench() {  # bench TAG TIMEOUT_CAP ARGS...: one bench_env process under what is left of BUDGET
+  local tag=$1 cap=$2; shift 2
+  local t; t=$(left "$cap")
+  if [ "$t" -lt 40 ]; then echo "$tag: skipped, ${t}s left of BUDGET $BUDGET"; return; fi
+  timeout "$t" python3 -m experiments.bench_env "$@" --steps 20 --repeats 3 --out "$OUT" \
+    --tag "$tag" > "$OUT/bench_env_$tag.log" 2>&1
+  echo "$tag rc=$? (${SECONDS}s)"; grep -v -i "warp\|deprecat" "$OUT/bench_env_$tag.log" | tail -4
+}
+for task in ${TASKS-antmaze antpush antfall}; do
+  bench "$task-n4096" "$STEP_TIMEOUT" --tasks "$task" --envs 4096
 done
-timeout 100 python3 -m experiments.bench_env --tasks antmaze --envs 1024 --steps 20 --repeats 3 \
-  --out "$OUT" --tag antmaze-n1024 > "$OUT/bench_env_1024.log" 2>&1
-grep -v -i warp "$OUT/bench_env_1024.log" | tail -4
+# SMALL: the N 1, 64, 1024 rows (one process, compiled side by side); SMALL= skips them.
+[ -z "${SMALL-antmaze}" ] || bench "${SMALL-antmaze}-small" 120 --tasks "${SMALL-antmaze}" --envs 1,64,1024

@@ -7,7 +7,7 @@
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 for unroll in 1 3; do
-  timeout "${RK4_TIMEOUT:-150}" python3 -m experiments.bench_env --tasks "${TASKS:-antpush}" \
+  timeout "$(left "${RK4_TIMEOUT:-150}")" python3 -m experiments.bench_env --tasks "${TASKS:-antpush}" \
     --envs "${N:-4096}" --steps 20 --repeats 3 --option "rk4_unroll=$unroll" \
     --out "$OUT" --tag "gpu-rk4-unroll$unroll" > "$OUT/rk4-unroll$unroll.log" 2>&1
   echo "bench_env rk4_unroll=$unroll rc=$?"; grep -v -i "warp\|deprecat" "$OUT/rk4-unroll$unroll.log" | tail -6

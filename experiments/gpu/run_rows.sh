@@ -28,7 +28,7 @@ for row in $ROWS; do
   [ -n "${ARGS[$row]:-}" ] || { echo "unknown row $row; allowed: ${!ARGS[*]}"; exit 2; }
   read -r mod rest <<< "${ARGS[$row]}"
   # shellcheck disable=SC2086
-  timeout "$T" python3 -m "experiments.$mod" $rest --out "$R" --tag "$row" 2>&1 \
+  timeout "$(left "$T")" python3 -m "experiments.$mod" $rest --out "$R" --tag "$row" 2>&1 \
     | grep -v -i "warp\|deprecat\|device_put" > "$R/$row.log"
   echo "$row rc=${PIPESTATUS[0]}"; tail -8 "$R/$row.log"
 done

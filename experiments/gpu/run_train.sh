@@ -9,6 +9,6 @@ export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 timeout 90 python3 -m hlps_jax.train --task point --steps 4000 --seeds 2 --runs-dir /tmp/runs \
   --quiet > "$OUT/train_point.log" 2>&1; echo "point rc=$?"; grep -v -i warp "$OUT/train_point.log" | tail -3
 cp /tmp/runs/point_sac/metrics.csv "$OUT/point_metrics.csv" 2>/dev/null
-timeout ${BENCH_TIMEOUT:-450} python3 -m experiments.bench_train --envs ${BENCH_ENVS:-16,256,2048} \
+timeout "$(left "${BENCH_TIMEOUT:-450}")" python3 -m experiments.bench_train --envs ${BENCH_ENVS:-16,256,2048} \
   --steps 40 --seeds 10 --seeds-envs 16 --out "$OUT" > "$OUT/bench_train.log" 2>&1
 echo "bench rc=$?"; grep -v -i warp "$OUT/bench_train.log" | tail -9
