@@ -37,6 +37,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -252,8 +253,19 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--runs-dir", default="runs/paper")
     parser.add_argument("--out", default="results")
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="wall seconds for the whole experiment, compiles included (0: none): each run "
+        "gets what is left (the trainer stops at its last evaluation that fits) and runs "
+        "left when it is spent are skipped; calling again resumes them",
+    )
     parser.add_argument("--dry-run", action="store_true", help="list the runs and exit")
     args = parser.parse_args(argv)
+    if not (args.time_limit >= 0 and math.isfinite(args.time_limit)):
+        parser.error(f"--time-limit must be >= 0 seconds (0: none), got {args.time_limit}")
     steps = EXPERIMENTS[args.experiment] if args.steps is None else args.steps
     if steps < 1 or args.seeds < 1:
         parser.error(f"--steps and --seeds must be >= 1, got {steps}, {args.seeds}")
@@ -301,17 +313,25 @@ def main(argv=None) -> int:
         "environment": benchlib.environment(),  # device, versions, flags, commit, time
         "runs": {},
     }
+    deadline = time.perf_counter() + args.time_limit if args.time_limit else None
+    skipped, n = [], 0
     for run, cfg in zip(runs, configs, strict=True):
         t0 = time.perf_counter()
+        if deadline is not None and deadline - t0 < 1.0:
+            skipped.append(run.name)
+            continue
         print(f"--- {run.name}: {steps} env steps x {args.seeds} seeds", flush=True)
         finished = _last_env_steps(runs_dir / run.name) >= steps
-        train.make_train(cfg)(run_dir=runs_dir / run.name, log=print)
+        limit = None if deadline is None else deadline - t0
+        train.make_train(cfg)(run_dir=runs_dir / run.name, log=print, time_limit=limit)
         if finished and run.name in before:  # already complete: keep its first timing
             manifest["runs"][run.name] = before[run.name]
         else:
             manifest["runs"][run.name] = {"wall_s": round(time.perf_counter() - t0, 1)}
         n = collect(runs, runs_dir, out)  # after every run: partial results survive
         manifest_path.write_text(json.dumps(manifest, indent=2))
+    if skipped:
+        print(f"--time-limit {args.time_limit:g} s spent; not started: {', '.join(skipped)}")
     print(f"wrote {n} rows to {out / 'runs.csv'}; make figures draws them")
     return 0
 

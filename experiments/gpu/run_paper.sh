@@ -11,6 +11,9 @@ export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 args=(--steps "${STEPS:-200000}" --seeds "${SEEDS:-10}" --runs-dir /tmp/runs --out "$OUT")
 [ -n "${TASKS:-}" ] && args+=(--tasks "$TASKS")
 [ -n "${METHODS:-}" ] && args+=(--methods "$METHODS")
-timeout "${PAPER_TIMEOUT:-530}" python3 -m experiments.paper "${EXP:-ablation}" "${args[@]}" \
+# --time-limit: the runs share what is left (each stops at its last evaluation that fits and
+# is collected into $OUT); the timeout, 30 s later, is only a guard.
+t=$(left "${PAPER_TIMEOUT:-530}")
+timeout "$t" python3 -m experiments.paper "${EXP:-ablation}" "${args[@]}" --time-limit $((t - 30)) \
   > "$OUT/paper.log" 2>&1
 echo "paper rc=$?"; grep -v -i warp "$OUT/paper.log" | tail -12
