@@ -17,6 +17,10 @@ difference of qpos after one control step from the same reset state, the physics
     python -m experiments.bench_compile                          # antmaze, HLPS, 16 envs
     python -m experiments.bench_compile --task pointmaze --runs 3
     python -m experiments.bench_compile --only-rk4               # the RK4 rows alone
+    python -m experiments.bench_compile --phases cache           # the cache rows alone
+
+The JSON is rewritten after every phase, so a command cut short keeps the phases it finished.
+The RK4 rows exist for the Ant tasks only (the others have no ``rk4_unroll``).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from pathlib import Path
 from experiments import benchlib
 
 COMPILED = re.compile(r"compiled in ([0-9.]+) s")
+PHASES = ("cache", "short", "rk4")
 
 
 def train_once(args, cache: Path, runs_dir: Path, name: str) -> dict:
@@ -170,27 +175,42 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default=None)
     parser.add_argument("--tag", default="")
     parser.add_argument(
-        "--only-rk4", action="store_true", help="only the RK4 unroll rows (no processes)"
+        "--phases",
+        default=",".join(PHASES),
+        help="comma list of: cache (cold vs warm processes), short (a run shorter than one "
+        "interval), rk4 (RK4 unrolled vs rolled; Ant tasks only); default all that apply",
     )
+    parser.add_argument("--only-rk4", action="store_true", help="same as --phases rk4")
     args = parser.parse_args(argv)
-    benchlib.no_compilation_cache()
     import envs
     from hlps_jax.config import AGENTS
 
     if args.task not in envs.names():
         parser.error(f"--task {args.task}: allowed {', '.join(envs.names())}")
+    phases = ["rk4"] if args.only_rk4 else [p for p in args.phases.split(",") if p]
+    bad = sorted(set(phases) - set(PHASES))
+    if bad or not phases:
+        parser.error(f"--phases {args.phases}: allowed a comma list of {', '.join(PHASES)}")
+    if "rk4" in phases and args.task not in envs.TASKS:
+        if args.only_rk4 or args.phases == "rk4":
+            parser.error(
+                f"--phases rk4: {args.task} has no rk4_unroll; allowed: {', '.join(envs.TASKS)}"
+            )
+        phases.remove("rk4")  # the default list: skip what this task does not have
+        print(f"{args.task} has no rk4_unroll option: no RK4 rows", flush=True)
     if args.agent not in AGENTS:
         parser.error(f"--agent {args.agent}: allowed {', '.join(AGENTS)}")
     for name in ("num_envs", "seeds", "steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.runs < 2 and not args.only_rk4:
+    if args.runs < 2 and "cache" in phases:
         parser.error(f"--runs must be >= 2 (one cold, at least one warm), got {args.runs}")
+    benchlib.no_compilation_cache()  # after the checks: a refused call changes nothing
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         cache, runs_dir = Path(tmp) / "cache", Path(tmp) / "runs"
-        for i in range(0 if args.only_rk4 else args.runs):
+        for i in range(args.runs if "cache" in phases else 0):
             res = train_once(args, cache, runs_dir, f"r{i}")
             files = list(cache.iterdir()) if cache.exists() else []
             row = {
@@ -216,15 +236,33 @@ def main(argv=None) -> None:
             rows.append(row)
             print(row, flush=True)
 
-    short = [] if args.only_rk4 else short_run_programs(args)
-    rk4 = rk4_programs(args)
-    device = benchlib.environment()["device_kind"]
+    record = {
+        "benchmark": "compile",
+        "task": args.task,
+        "agent": args.agent,
+        "num_envs": args.num_envs,
+        "seeds": args.seeds,
+        "steps": args.steps,
+        "phases": phases,
+        "rows": rows,
+        "short_run": [],
+        "rk4_unroll": [],
+        "environment": benchlib.environment(),
+    }
+    path = benchlib.write_json("compile", record, args.out, args.tag)
+    if "short" in phases:
+        record["short_run"] = short_run_programs(args)
+        benchlib.write_json("compile", record, args.out, args.tag)
+    if "rk4" in phases:
+        record["rk4_unroll"] = rk4_programs(args)
+        benchlib.write_json("compile", record, args.out, args.tag)
+    device = record["environment"]["device_kind"]
     print(
         f"\ntrainer compile with XLA's persistent cache: {args.task}, {args.agent}, "
         f"{args.num_envs} envs x {args.seeds} seeds, {args.steps} env steps per process ({device})"
     )
     benchlib.print_table(
-        rows + short + rk4,
+        rows + record["short_run"] + record["rk4_unroll"],
         [
             ("what", "run", "s"),
             ("compile_s", "compile s", ".1f"),
@@ -238,19 +276,7 @@ def main(argv=None) -> None:
             ("one_step_qpos_max_abs_diff", "1-step qpos diff", ".1e"),
         ],
     )
-    record = {
-        "benchmark": "compile",
-        "task": args.task,
-        "agent": args.agent,
-        "num_envs": args.num_envs,
-        "seeds": args.seeds,
-        "steps": args.steps,
-        "rows": rows,
-        "short_run": short,
-        "rk4_unroll": rk4,
-        "environment": benchlib.environment(),
-    }
-    print("wrote", benchlib.write_json("compile", record, args.out, args.tag))
+    print("wrote", path)
     if not all(r["same_metrics"] for r in rows[1:]):
         sys.exit("the warm run's metrics differ from the cold run's")
 
