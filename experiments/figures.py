@@ -24,6 +24,7 @@ import csv
 import json
 import math
 import sys
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -184,11 +185,15 @@ def curves_of(rows: list[dict], metric: str = METRIC) -> dict:
 
 
 def mean_ci(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(mean, s.e., 95 % half-width)`` over seeds (axis 0); s.e. 0 for one seed."""
-    n = values.shape[0]
-    mean = np.nanmean(values, axis=0)
-    se = np.nanstd(values, axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.zeros_like(mean)
-    return mean, se, _t975(n - 1) * se
+    """``(mean, s.e., 95 % half-width)`` over seeds (axis 0), each column over its finite
+    values (a seed missing at a step is NaN there, and not counted); s.e. 0 for one seed."""
+    n = np.sum(np.isfinite(values), axis=0)  # seeds per column
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN column is NaN
+        mean = np.nanmean(values, axis=0)
+        se = np.where(n > 1, np.nanstd(values, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), 0.0)
+    t = np.array([_t975(int(k) - 1) for k in np.ravel(n)]).reshape(np.shape(n))
+    return mean, se, t * se
 
 
 def _t975(dof: int) -> float:
@@ -202,8 +207,18 @@ def _t975(dof: int) -> float:
         return 1.96
 
 
+def _steps_label(steps) -> str:
+    """450048 → ``450k``, 5000000 → ``5M``, 2500000 → ``2.5M``, 800 → ``800``."""
+    steps = int(steps)
+    if steps >= 1_000_000:
+        return f"{steps / 1e6:.3g}M"
+    return f"{steps / 1e3:.0f}k" if steps >= 1000 else str(steps)
+
+
 def final_table(rows: list[dict], experiment: str) -> str:
-    """Markdown: rows (task, variant), columns methods, cells ``ours (paper)``."""
+    """Markdown: rows (task, variant), columns methods, cells ``ours @ env steps (paper)``:
+    the mean ± s.e. over seeds at the last env step all of a method's seeds reached (the
+    paper's figure is at the end of its own, longer, runs)."""
     curves = curves_of(rows)
     methods = list(dict.fromkeys(r["method"] for r in rows))
     head = "| task | variant | " + " | ".join(LABELS.get(m, m) for m in methods) + " |"
@@ -216,7 +231,8 @@ def final_table(rows: list[dict], experiment: str) -> str:
                 continue
             steps, values = by_method[m]
             mean, se, _ = mean_ci(values[:, -1:])
-            cell = f"{mean[0]:.2f} ± {se[0]:.2f}"
+            # Methods of a row may end at different steps: each cell names its own.
+            cell = f"{mean[0]:.2f} ± {se[0]:.2f} @ {_steps_label(steps[-1])}"
             paper = PAPER.get((paper_experiment(experiment), task, variant.split("-")[0], m))
             if paper:
                 cell += f" ({paper[0]:.2f} ± {paper[1]:.2f})"

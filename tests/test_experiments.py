@@ -56,9 +56,54 @@ def test_command_line_lists_runs_and_rejects_bad_input(capsys):
         (["ablation", "--set", "hlps.kk=3", "--dry-run"], "kk"),
         (["transfer", "--tasks", "antfall", "--dry-run"], "SOURCE,TARGET"),
         (["ablation", "--tasks", "antmase", "--dry-run"], "antmase"),
+        (["ablation", "--time-limit", "-1", "--dry-run"], "--time-limit must be >= 0"),
+        (["ablation", "--time-limit", "nan", "--dry-run"], "--time-limit must be >= 0"),
     ]:
         with pytest.raises(SystemExit) as err:
             paper.main(argv)
+        assert err.value.code == 2
+        assert msg in capsys.readouterr().err
+
+
+def test_time_limit_is_shared_by_the_runs_and_skips_the_rest(monkeypatch, tmp_path, capsys):
+    """Each run gets what is left of --time-limit; runs past it are skipped, and what ran is
+    collected (a device command's timeout used to kill the run before any collection)."""
+    from hlps_jax import train
+
+    clock = {"now": 0.0}
+    limits = []
+
+    def fake_make_train(cfg):
+        def run(run_dir, log, time_limit=None):
+            limits.append(time_limit)
+            clock["now"] += 70.0  # each run takes 70 s of the budget
+            return None, []
+
+        return run
+
+    monkeypatch.setattr(train, "make_train", fake_make_train)
+    monkeypatch.setattr(paper.time, "perf_counter", lambda: clock["now"])
+    argv = ["ablation", "--tasks", "pointmaze", "--steps", "100", "--seeds", "1"]
+    argv += ["--runs-dir", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]
+    assert paper.main([*argv, "--time-limit", "100"]) == 0
+    assert limits == [100.0, 30.0]  # the third of the ablation's three runs never starts
+    out = capsys.readouterr().out
+    assert "--time-limit 100 s spent; not started: pointmaze-stochastic-hlps_b" in out
+    limits.clear()
+    assert paper.main(argv) == 0  # no limit: every run, unbounded
+    assert limits == [None, None, None]
+
+
+def test_bench_compile_names_bad_phases_and_tasks_without_rk4(capsys):
+    from experiments import bench_compile
+
+    for argv, msg in [
+        (["--phases", "cache,foo"], "allowed a comma list of cache, short, rk4"),
+        (["--task", "point", "--phases", "rk4"], "point has no rk4_unroll; allowed: antmaze"),
+        (["--task", "pointmaze", "--only-rk4"], "pointmaze has no rk4_unroll"),
+    ]:
+        with pytest.raises(SystemExit) as err:
+            bench_compile.main(argv)
         assert err.value.code == 2
         assert msg in capsys.readouterr().err
 
@@ -132,13 +177,24 @@ def test_final_table_puts_the_paper_next_to_ours():
     final = [r["success_eval_goal"] for r in rows if r["task"] == "antmaze"
              and r["method"] == "hlps" and r["env_steps"] == 5000]  # fmt: skip
     assert (
-        f"{np.mean(final):.2f} ± {np.std(final, ddof=1) / np.sqrt(3):.2f} (0.96 ± 0.00)" in antmaze
+        f"{np.mean(final):.2f} ± {np.std(final, ddof=1) / np.sqrt(3):.2f} @ 5k (0.96 ± 0.00)"
+        in antmaze
     )
     # A results directory named after a paper experiment (``table3-gpu``) compares with it.
     assert figures.final_table(rows, "table3-gpu") == table
     suffixed = [{**r, "variant": r["variant"] + "-upd64"} for r in rows]
     assert "(0.96 ± 0.00)" in figures.final_table(suffixed, "table3-gpu")
     assert "(0.96" not in figures.final_table(rows, "noise")
+
+
+def test_mean_ci_counts_only_the_seeds_with_a_value():
+    values = np.array([[1.0, 2.0, np.nan], [3.0, np.nan, np.nan], [5.0, 6.0, 4.0]])
+    mean, se, half = figures.mean_ci(values)
+    np.testing.assert_allclose(mean, [3.0, 4.0, 4.0])
+    np.testing.assert_allclose(se, [2.0 / np.sqrt(3), np.sqrt(8.0) / np.sqrt(2), 0.0])
+    from scipy.stats import t
+
+    np.testing.assert_allclose(half, [t.ppf(0.975, 2) * se[0], t.ppf(0.975, 1) * se[1], 0.0])
 
 
 def test_latent_figure_and_results_readme_from_csvs_alone(tmp_path):
