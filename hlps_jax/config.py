@@ -502,12 +502,17 @@ def _converter(hint):
     raise TypeError(f"no command-line converter for {hint}")
 
 
-def _add_flags(parser, cls, prefix=""):
+def _add_flags(parser, defaults, prefix=""):
+    """One flag per leaf field of the config instance ``defaults``, its help naming the
+    value there (a nested learner's default is its enclosing config's, e.g. the HLPS high
+    level's fixed α, not the bare ``SACConfig``'s)."""
+    cls = type(defaults)
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         hint = hints[f.name]
+        value = getattr(defaults, f.name)
         if dataclasses.is_dataclass(hint):
-            _add_flags(parser, hint, f"{prefix}{f.name}.")
+            _add_flags(parser, value, f"{prefix}{f.name}.")
             continue
         conv, metavar = _converter(hint)
         flag = "--" + (prefix + f.name).replace("_", "-")
@@ -517,17 +522,28 @@ def _add_flags(parser, cls, prefix=""):
             type=conv,
             default=None,
             metavar=metavar,
-            help=f"default {f.default!r}",
+            help=f"default {value!r}",
         )
 
 
 def make_parser(prog: str = "python -m hlps_jax.train") -> argparse.ArgumentParser:
     # allow_abbrev=False: a misspelt or shortened option is an error, not another option
     parser = _OneLineParser(
-        prog=prog, description="Train an agent on an MJX task.", allow_abbrev=False
+        prog=prog,
+        description="Train an agent on an MJX task.",
+        epilog="The defaults shown are TrainConfig's own. The agent's preset and then the "
+        "task's (hlps_jax.config.AGENT_PRESETS, PRESETS: e.g. batch 128 for the hierarchical "
+        "agents, the paper's steps per task) apply on top, then these flags; --show-config "
+        "prints the result.",
+        allow_abbrev=False,
     )
-    _add_flags(parser, TrainConfig)
+    _add_flags(parser, TrainConfig())
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--show-config",
+        action="store_true",
+        help="print the resolved configuration (defaults, presets, flags) as JSON and exit",
+    )
     return parser
 
 
@@ -536,7 +552,9 @@ def parse_args(argv, task_names) -> tuple[TrainConfig, argparse.Namespace]:
     exits with status 2 and one line on stderr."""
     parser = make_parser()
     args = parser.parse_args(argv)
-    flat = {k: v for k, v in vars(args).items() if v is not None and k != "quiet"}
+    flat = {
+        k: v for k, v in vars(args).items() if v is not None and k not in ("quiet", "show_config")
+    }
     nested: dict = {}
     for key, value in flat.items():
         node = nested
@@ -546,6 +564,16 @@ def parse_args(argv, task_names) -> tuple[TrainConfig, argparse.Namespace]:
         node[leaf] = value
     task = nested.get("task", TrainConfig.task)
     agent = nested.get("agent", TrainConfig.agent)
+    # A learner section the agent does not read would be accepted and silently do nothing.
+    used = "hlps" if agent in HIERARCHICAL else agent
+    for section in ("sac", "td3", "hlps"):
+        if section != used and section in nested and agent in AGENTS:
+            given = sorted(k for k in flat if k.startswith(section + "."))
+            owner = "the hierarchical agents" if section == "hlps" else f"agent {section}"
+            parser.error(
+                f"{', '.join('--' + k.replace('_', '-') for k in given)}: --{section}.* "
+                f"configures {owner}, not agent {agent}; allowed for {agent}: --{used}.*"
+            )
     config = preset(task, agent)
     try:
         config = with_overrides(config, nested)

@@ -896,10 +896,23 @@ def init_distributed() -> None:
         ) from None
 
 
-def main(argv=None) -> int:
-    import envs
+def import_envs():
+    """The ``envs`` package, imported with MJX's "Failed to import warp" lines (``print``s of
+    ``mujoco.mjx.warp``, where the optional Warp backend is absent) sent to stderr, so that a
+    command's stdout holds only its own output (``--show-config``'s JSON)."""
+    import contextlib
 
+    with contextlib.redirect_stdout(sys.stderr):
+        import envs
+    return envs
+
+
+def main(argv=None) -> int:
+    envs = import_envs()
     config, args = parse_args(argv, envs.names())
+    if args.show_config:
+        print(json.dumps(config.to_dict(), indent=2, default=list))
+        return 0
     run_dir = Path(config.runs_dir) / config.run_name
     try:
         if config.distributed:

@@ -57,8 +57,8 @@ def test_bool_flag_spellings(text, want):
 
 
 def test_optional_float_and_int_list_flags():
-    config = parse("--sac.target-entropy -3.5 --td3.hidden 16 --agent td3")
-    assert config.sac.target_entropy == -3.5
+    assert parse("--sac.target-entropy -3.5").sac.target_entropy == -3.5
+    config = parse("--td3.hidden 16 --agent td3")
     assert config.td3.hidden == (16,) and isinstance(config.td3.hidden, tuple)
     assert config.agent == "td3"
     # a pair of floats (it was parsed as integers, so its default's form was refused)
@@ -256,3 +256,39 @@ def test_env_dof_padding_reaches_the_ant_tasks():
     cfg = parse("--task antpush --env.dof-padding always")
     assert cfg.env.options("antpush")["dof_padding"] == "always"
     assert envs.make("antpush", **cfg.env.options("antpush")).mj_model.nv == 17
+
+
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        ("--agent hlps --sac.init-alpha 0.5 --sac.learn-alpha false",
+         "--sac.init-alpha, --sac.learn-alpha: --sac.* configures agent sac, not agent hlps; "
+         "allowed for hlps: --hlps.*"),
+        ("--agent td3 --hlps.k 5", "--hlps.* configures the hierarchical agents, not agent td3"),
+        ("--td3.hidden 16", "--td3.* configures agent td3, not agent sac; allowed for sac"),
+    ],
+)  # fmt: skip
+def test_flags_of_a_learner_the_agent_does_not_use_are_refused(argv, msg, capsys):
+    with pytest.raises(SystemExit) as exc:
+        parse_args(argv.split(), TASKS)
+    assert exc.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_help_names_a_nested_learners_own_default_and_show_config_resolves_presets(capsys):
+    """--help gives each learner's default as its enclosing config sets it (the HLPS high
+    level's α is fixed at 0.2, its low level's reward scale is 0.1); --show-config prints
+    the configuration after the presets and flags, as JSON alone on stdout."""
+    from hlps_jax import train
+    from hlps_jax.config import make_parser
+
+    help_text = " ".join(make_parser().format_help().split())
+    assert "--hlps.high.learn-alpha BOOL default False" in help_text
+    assert "--hlps.high.init-alpha FLOAT default 0.2" in help_text
+    assert "--hlps.low.reward-scale FLOAT default 0.1" in help_text
+    assert "--show-config prints the result" in help_text
+    assert (
+        train.main(["--agent", "hlps", "--task", "antpush", "--hlps.k", "7", "--show-config"]) == 0
+    )
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["batch_size"] == 128  # the hierarchical agents' preset, not TrainConfig's 256
+    assert shown["hlps"]["k"] == 7 and shown["hlps"]["high"]["learn_alpha"] is False
