@@ -8,7 +8,8 @@ checkpoint, runs the same evaluation as training (10 + 10 deterministic episodes
 and prints the success rates; then it rolls out one eval-goal episode of one seed and writes
 it as an animated GIF: MuJoCo's renderer for the Ant tasks when an OpenGL backend is
 available (``MUJOCO_GL=egl`` or ``osmesa``), else a top-down drawing (walls, chasms, goal,
-the path so far), which works everywhere.
+the path so far) for the maze and point tasks, which works everywhere (the 7-DOF arms need
+OpenGL: their qpos are joint angles).
 """
 
 from __future__ import annotations
@@ -139,13 +140,19 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     run_dir = Path(args.run) if "/" in args.run else Path(args.runs_dir) / args.run
     try:
+        if args.out is not None:  # checked before the load and the compile, not after
+            out = Path(args.out)
+            if out.suffix.lower() != ".gif" or out.is_dir():
+                raise ValueError(f"--out {out}: allowed a .gif file path")
+            if not out.parent.is_dir():
+                raise ValueError(f"--out {out}: its folder {out.parent} does not exist")
         config, programs, state, env_steps = load(run_dir)
         if not 0 <= args.seed_index < config.seeds:
             raise ValueError(f"--seed-index {args.seed_index}; allowed: 0 .. {config.seeds - 1}")
     except ValueError as err:
         sys.stderr.write(f"python -m hlps_jax.evaluate: error: {err}\n")
         return 2
-    _, evaluate = programs.compiled(state)
+    _, evaluate = programs.compiled(state, full=False)  # the evaluation program alone
     evals, _ = jax.device_get(evaluate(state.seeds.agent, programs.eval_key(env_steps)))
     print(f"{run_dir}: {config.agent} on {config.task}, checkpoint at {env_steps} env steps")
     for s in range(config.seeds):
@@ -157,20 +164,38 @@ def main(argv=None) -> int:
     agent_state = jax.tree.map(lambda x: x[args.seed_index], state.seeds.agent)
     xy, qpos, success = rollout(programs, agent_state, programs.eval_key(env_steps))
     frames = None
+    # The top-down view draws x, y in a maze or on the point's plane (an arm's qpos are angles).
+    topdown_ok = qpos is None or getattr(programs.env, "maze", None) is not None
+    if args.renderer == "mujoco" and qpos is None:
+        sys.stderr.write(
+            f"python -m hlps_jax.evaluate: error: --renderer mujoco: {config.task} has no "
+            "MuJoCo model; allowed: auto or topdown\n"
+        )
+        return 2
+    if args.renderer == "topdown" and not topdown_ok:
+        sys.stderr.write(
+            f"python -m hlps_jax.evaluate: error: --renderer topdown draws maze and point "
+            f"tasks, not {config.task}; allowed: auto or mujoco\n"
+        )
+        return 2
     if args.renderer in ("auto", "mujoco") and qpos is not None:
         import envs
 
         try:
             frames = list(envs.render(programs.env, _QposStates(qpos)))
         except RuntimeError as err:
-            if args.renderer == "mujoco":
+            if args.renderer == "mujoco" or not topdown_ok:
                 sys.stderr.write(f"python -m hlps_jax.evaluate: error: {err}\n")
                 return 2
             print(f"no OpenGL backend ({err.__class__.__name__}); writing the top-down view")
     if frames is None:
         frames = topdown_frames(programs.env, xy)
     out = Path(args.out) if args.out else run_dir / f"eval_{env_steps}.gif"
-    write_gif(frames, out)
+    try:
+        write_gif(frames, out)
+    except OSError as err:
+        sys.stderr.write(f"python -m hlps_jax.evaluate: error: writing {out}: {err}\n")
+        return 2
     reached = "reached" if np.any(success) else "did not reach"
     print(f"wrote {out} ({len(frames)} frames; the eval-goal episode {reached} the goal)")
     return 0

@@ -554,3 +554,11 @@ def test_make_eval_prints_success_and_writes_a_rollout_gif(hlps_run, tmp_path, c
         assert gif.n_frames == 51 and gif.size == (320, 320)  # start + 50 steps
     assert evaluate.main(["--run", str(tmp_path / "missing")]) == 2
     assert "no run at" in capsys.readouterr().err
+    # A bad --out is refused before any load or compile.
+    for bad, msg in [
+        (tmp_path, "allowed a .gif file path"),
+        (tmp_path / "roll.mp4", "allowed a .gif file path"),
+        (tmp_path / "no" / "roll.gif", "does not exist"),
+    ]:
+        assert evaluate.main(["--run", str(tmp_path / "missing"), "--out", str(bad)]) == 2
+        assert msg in capsys.readouterr().err

@@ -395,3 +395,14 @@ def test_a_transfer_run_resumes_without_its_source_and_bad_configs_are_named(tmp
         assert train.main([*argv, "--init-from", "src"]) == 2
     err = capsys.readouterr().err
     assert f"{runs / 'xfer' / 'config.json'} is not a readable run configuration" in err, err
+
+
+def test_evaluate_refuses_the_mujoco_renderer_for_a_task_without_a_model(
+    point_run, tmp_path, capsys
+):
+    from hlps_jax import evaluate
+
+    out = tmp_path / "x.gif"
+    rc = evaluate.main(["--run", str(point_run["dir"]), "--renderer", "mujoco", "--out", str(out)])
+    assert rc == 2 and not out.exists()
+    assert "--renderer mujoco: point has no MuJoCo model" in capsys.readouterr().err
