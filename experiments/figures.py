@@ -376,8 +376,9 @@ README_HEAD = """# Results
 
 Written by `make figures` (`experiments/figures.py`) from the CSVs that `experiments/paper.py`
 collects; do not edit by hand. Each experiment's `table.md` puts our final success rate
-(mean ± s.e. over seeds, last evaluation) next to the paper's `(mean ± s.e.)` where the paper
-reports one, and `curves.png` shows the learning curves with 95 % bands.
+(mean ± s.e. over seeds at the last evaluation all seeds reached, `@` its env step) next to the
+paper's `(mean ± s.e.)` where the paper reports one, and `curves.png` shows the learning
+curves with 95 % bands.
 
 | experiment | runs | env steps per run | seeds | device | date |
 | --- | ---: | ---: | ---: | --- | --- |
@@ -388,6 +389,9 @@ The paper's budgets are 10 M env steps (Table 1, the window sweep) and 5 M (Tabl
 sweep, ablation, transfer), 10 seeds. A row with fewer steps is a smoke version: its numbers
 show that the pipeline runs, not the paper's result. Reproduce with
 `python -m experiments.paper EXPERIMENT --steps N --seeds S`, then `make figures`.
+The runs dated before 2026-12-18 used SAC networks of three hidden layers of 256 (the default
+then; now two, the paper's "three fully-connected layers" as the official code has them):
+each run's `config.json` (under `raw/`, where kept) names its networks.
 """
 
 

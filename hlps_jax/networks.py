@@ -1,8 +1,9 @@
 """Flax networks for the learners: MLP, tanh-squashed Gaussian actor, deterministic actor, and
 an ensemble of Q critics evaluated as one batched network.
 
-The paper's appendix: "3 fully connected layers of 256 units, ReLU" for actor and critic at
-both levels. Actions leave the actors already scaled to their bounds
+The paper's appendix: actor and critic at both levels of "three fully-connected layers
+(hidden layer dimension 256) with ReLU nonlinearities", i.e. ``MLP((256, 256), out)``: two
+hidden layers and the output layer, as in the official code. Actions leave the actors already scaled to their bounds
 ``[low, high]`` (``[-1, 1]`` for the env's motors, ``[-20, 20]`` for HLPS's latent subgoals).
 """
 

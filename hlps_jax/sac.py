@@ -12,7 +12,9 @@ functions over a :class:`SACState` pytree: ``create``, ``act``, ``update``.
   critic and actor steps independent, so XLA can overlap them; in the trainer on 2 CPU cores
   it gained 1–3 % (bench-train; BENCHMARKS.md, "Trainer").
 
-Paper appendix: learning rate 2e-4 for actor and critic at both levels, γ 0.99, 3×256 ReLU.
+Paper appendix: learning rate 2e-4 for actor and critic at both levels, γ 0.99, "three
+fully-connected layers (hidden layer dimension 256)" with ReLU: two hidden layers of 256 and the
+output layer, the official code's 2 × 256 (``hidden=(256, 256)``).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ ACTOR_AGAINST = ("updated", "current")
 class SACConfig:
     """SAC hyper-parameters (frozen: part of the compiled program's identity)."""
 
-    hidden: tuple[int, ...] = (256, 256, 256)
+    hidden: tuple[int, ...] = (256, 256)
     actor_lr: float = 2e-4
     critic_lr: float = 2e-4
     alpha_lr: float = 2e-4

@@ -99,11 +99,13 @@ class HLPSConfig:
     off the training stream); 0 turns the diagnostic off. ``terminal_on_success``:
     the high-level reward sums env rewards until the first success in the segment and the
     transition does not bootstrap past it (official code); False: plain sum, always
-    bootstrap. ``high``/``low``: the two SAC learners (lr 2e-4, τ 0.005, γ 0.99, 3×256; the
+    bootstrap. ``high``/``low``: the two SAC learners (lr 2e-4, τ 0.005, γ 0.99, 2×256; the
     high level's α fixed at 0.2 as in the official code, the low level's learned). The
     paper's "reward scaling 0.1 for both levels": the low level's SAC scales its intrinsic
     reward by 0.1 (official ``low_reward_coeff``); the high level's env reward already is
-    −0.1·distance (the official env's scaling), so its SAC adds none.
+    −0.1·distance (the official env's scaling), so its SAC adds none; under
+    ``env.reward="sparse"`` (1 on success, else 0; the official code has no sparse variant)
+    the high level takes that reward unscaled, as HRAC does for its sparse tasks.
 
     The baselines and ablations (:data:`METHODS`, docs/methods.md) are settings of the same
     agent: ``subgoal_space`` "latent" (learned φ) or "xy" (the true torso x, y: Oracle, HIRO,
