@@ -3,8 +3,9 @@ an ensemble of Q critics evaluated as one batched network.
 
 The paper's appendix: actor and critic at both levels of "three fully-connected layers
 (hidden layer dimension 256) with ReLU nonlinearities", i.e. ``MLP((256, 256), out)``: two
-hidden layers and the output layer, as in the official code. Actions leave the actors already scaled to their bounds
-``[low, high]`` (``[-1, 1]`` for the env's motors, ``[-20, 20]`` for HLPS's latent subgoals).
+hidden layers and the output layer, as in the official code. Actions leave the actors
+already scaled to their bounds ``[low, high]`` (``[-1, 1]`` for the env's motors,
+``[-20, 20]`` for HLPS's latent subgoals).
 """
 
 from __future__ import annotations

@@ -60,6 +60,7 @@ def low_items(states, actions, done, subgoal=None, z_next=None, seg_end=None):
         seg_end=jnp.zeros((n, length)) if seg_end is None else jnp.asarray(seg_end),
         high_action=jnp.zeros((n, length, d)),
         seg_offset=jnp.zeros((n, length), jnp.int32),
+        explored=jnp.zeros((n, length)),
     )
 
 
@@ -86,7 +87,8 @@ def hiro():
     end = states[np.arange(b), seg_len]  # s_{t+len}
     offset = np.clip(end - states[:, 0], -3, 3)
     goal = states[:, 0] + offset
-    low_obs = np.concatenate([states[:, :k], np.repeat(goal[:, None], k, 1)], -1)
+    # The low level sees its x, y goal relative to the torso: [s, g − s_xy] (HIRO's input).
+    low_obs = np.concatenate([states[:, :k], goal[:, None] - states[:, :k, :2]], -1)
     actions = np.asarray(sac.act(state.low, jnp.asarray(low_obs), jax.random.PRNGKey(1), True))
     actions = np.where(np.arange(k)[None, :, None] < seg_len[:, None, None], actions, 5.0)
     buf = fill(low_items(states, actions, np.zeros((b, k))), capacity=k)
@@ -126,7 +128,7 @@ def test_hiro_relabel_picks_the_maximum_likelihood_candidate(hiro):
     # log-likelihood (0, exact) beats every other candidate of each segment.
     def score(rel):
         goal = h["states"][:, 0] + rel
-        obs = np.concatenate([h["states"][:, :4], np.repeat(goal[:, None], 4, 1)], -1)
+        obs = np.concatenate([h["states"][:, :4], goal[:, None] - h["states"][:, :4, :2]], -1)
         mu = np.asarray(sac.act(h["state"].low, jnp.asarray(obs), jax.random.PRNGKey(0), True))
         mask = np.arange(4)[None] < h["seg_len"][:, None]
         return -np.sum(mask * np.sum((h["actions"] - mu) ** 2, -1), -1)
@@ -259,9 +261,10 @@ def test_hess_counts_the_hashed_latent_cell_of_every_new_state():
     z_next = rng.uniform(-3, 3, (n, length, 2)).astype(np.float32)
     seg_end = np.zeros((n, length))
     seg_end[:, -1] = 1
-    buf = fill(
-        low_items(xy, np.zeros((n, length, 2)), np.zeros((n, length)), subgoal, z_next, seg_end), 8
-    )
+    items = low_items(xy, np.zeros((n, length, 2)), np.zeros((n, length)), subgoal, z_next, seg_end)
+    explored = np.array([1.0, 0.0, 1.0])  # env 1's subgoal came from the policy, not HESS
+    items = items.replace(explored=jnp.broadcast_to(jnp.asarray(explored)[:, None], (n, length)))
+    buf = fill(items, 8)
     ex = jax.jit(agent.count_visits)(state.explore, buf, jax.random.PRNGKey(1))
     phi = np.asarray(agent.encode(state.explore.encoder_old, jnp.asarray(xy[:, -1])))
     counts = np.zeros(agent.config.hess_table)
@@ -269,9 +272,10 @@ def test_hess_counts_the_hashed_latent_cell_of_every_new_state():
     np.testing.assert_array_equal(np.asarray(ex.counts), counts)
     pot = np.zeros(agent.config.hess_table)
     gap = np.linalg.norm(z_next[:, -1] - subgoal[:, -1], axis=-1)
-    np.add.at(pot, np.asarray(agent.latent_cell(jnp.asarray(subgoal[:, -1]))), gap)
+    # Only actively chosen subgoals are scored (HESS's success_hash), each in its own cell.
+    np.add.at(pot, np.asarray(agent.latent_cell(jnp.asarray(subgoal[:, -1]))), explored * gap)
     np.testing.assert_allclose(np.asarray(ex.potential_sum), pot, rtol=1e-6)
-    assert float(ex.potential_n.sum()) == n
+    assert float(ex.potential_n.sum()) == explored.sum()
     # Hash cells: side 3.0 in latent space, so points 3 apart on one axis differ in cell.
     c = agent.latent_cell(jnp.array([[0.1, 0.1], [2.9, 2.9], [3.1, 0.1]]))
     assert int(c[0]) == int(c[1]) != int(c[2])
@@ -281,11 +285,16 @@ def test_hess_subgoal_is_the_least_visited_candidate_within_reach():
     agent = make_agent("hess", hess_explore_start=0, hess_potential_start=10**9)
     state = agent.create(jax.random.PRNGKey(0))
     ex = state.explore
+    # φ has drifted 3.5 (more than a cell) from φ_old since the counts began: the counts are
+    # φ_old's (count_visits), so they must be looked up in φ_old's cells.
+    drifted = jax.tree.map(lambda x: x, ex.encoder_old)
+    drifted["params"]["Dense_1"]["bias"] = drifted["params"]["Dense_1"]["bias"] + 3.5
+    state = state.replace(encoder_params=drifted)
     # Spread candidates apart in latent space by choosing states whose latents differ; then
     # make all but one candidate's cell heavily visited.
     cands = jnp.asarray(np.random.default_rng(4).uniform(-30, 30, (5, 2)), jnp.float32)
     cz = agent.latent(state.encoder_params, cands)
-    cells = agent.latent_cell(cz)
+    cells = agent.latent_cell(agent.encode(ex.encoder_old, cands))
     counts = jnp.zeros(agent.config.hess_table).at[cells].set(100.0).at[cells[2]].set(0.0)
     state = state.replace(explore=ex.replace(candidates=cands, counts=counts))
     n = 64
@@ -447,3 +456,19 @@ def test_xy_agent_with_hidden_inputs_sets_subgoals_from_the_true_position():
     (_, c0), (_, c1) = act(obs), act(moved)
     np.testing.assert_array_equal(c0.high_action, c1.high_action)  # the policy is blind to x, y
     np.testing.assert_allclose(c1.subgoal - c0.subgoal, shift, atol=1e-6)  # g = clip(x, y + a)
+    # Mid-segment, with g held, the low level must still locate g although its x, y inputs are
+    # zeroed: it sees g − s_xy (HIRO's and HRAC's controller input), not the absolute g.
+    env_state = envs.PointEnv(episode_length=20).reset(jax.random.PRNGKey(0))
+    env_state = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), env_state)
+    held = c0.replace(seg_step=jnp.ones(n, c0.seg_step.dtype))
+    a0, _ = agent.act(state, held, env_state.replace(obs=obs), jax.random.PRNGKey(1), 0, True)
+    a1, _ = agent.act(state, held, env_state.replace(obs=moved), jax.random.PRNGKey(1), 0, True)
+    assert np.abs(np.asarray(a1 - a0)).max() > 1e-4
+    s_xy = jnp.asarray([[1.0, 2.0]])
+    np.testing.assert_allclose(
+        agent.low_input(s_xy, jnp.asarray([[4.0, 0.0]]))[:, 2:], [[3.0, -2.0]]
+    )
+    latent_agent = make_agent("hlps")
+    np.testing.assert_allclose(
+        latent_agent.low_input(s_xy, jnp.asarray([[4.0, 0.0]]))[:, 2:], [[4.0, 0.0]]
+    )

@@ -387,6 +387,7 @@ class LowItem:
     seg_end: jax.Array  # [] 1 where a segment ended with this step
     high_action: jax.Array  # [d] the relative subgoal a that set g_t (g_t = clip(z + a))
     seg_offset: jax.Array  # [] int32: steps from the segment's first step to this one
+    explored: jax.Array  # [] 1 if g_t came from HESS's active exploration
 
 
 @struct.dataclass
@@ -490,6 +491,16 @@ class HLPSAgent:
     def state_of(self, obs: jax.Array) -> jax.Array:
         """The state part of an observation ``[..., S + goal_dim] → [..., S]``."""
         return obs[..., : self.state_size]
+
+    def low_input(self, states: jax.Array, subgoal: jax.Array) -> jax.Array:
+        """The low level's input ``[s, g]`` (``[..., S] , [..., d] → [..., S + d]``). For x, y
+        subgoals (Oracle, HIRO, HRAC) the goal enters relative to the torso, ``g − s_xy``: HIRO's
+        and HRAC's controller input (their goal transition ``g' = s + g − s'`` keeps the absolute
+        ``g`` fixed), and the only form that locates the goal on the image variants, where the
+        networks see x, y zeroed. The buffer and the reward keep the absolute ``g``."""
+        if self.config.subgoal_space == "xy":
+            subgoal = subgoal - states[..., :2]
+        return jnp.concatenate([states, subgoal], axis=-1)
 
     def _optimizers(self):
         return optax.adam(self.config.encoder_lr), optax.adam(self.config.gp_lr)
@@ -666,7 +677,7 @@ class HLPSAgent:
             seg_start=jnp.where(new, carry.steps_done, carry.seg_start),
             explored=jnp.where(new, explored, carry.explored),
         )
-        low_obs = jnp.concatenate([self.state_of(obs), subgoal], axis=-1)
+        low_obs = self.low_input(self.state_of(obs), subgoal)
         if deterministic:
             return sac.act(state.low, low_obs, k_low, deterministic=True), carry
         action = branch(
@@ -694,9 +705,13 @@ class HLPSAgent:
         """
         cfg, ex = self.config, state.explore
         cz = self.latent(state.encoder_params, ex.candidates)  # [M, d]
-        cells = self.latent_cell(cz)
+        # Counts are kept under φ_old (count_visits): look them up there. φ trains every step
+        # and φ_old moves every hess_refresh_every steps, so the current φ's cells would read other
+        # cells' counts once it drifts. The subgoals' shortfalls are in the φ of their time.
+        cells = self.latent_cell(self.encode(ex.encoder_old, ex.candidates))
+        goal_cells = self.latent_cell(cz)
         use_potential = env_steps >= cfg.hess_potential_start
-        potential = ex.potential_sum[cells] / jnp.maximum(ex.potential_n[cells], 1.0)
+        potential = ex.potential_sum[goal_cells] / jnp.maximum(ex.potential_n[goal_cells], 1.0)
         score = (
             ex.counts[cells] + jnp.where(use_potential, cfg.hess_potential_coeff, 0.0) * potential
         )
@@ -753,6 +768,7 @@ class HLPSAgent:
             seg_end=seg_end.astype(jnp.float32),
             high_action=carry.high_action,
             seg_offset=carry.seg_step,
+            explored=carry.explored,
         )
         # A new episode restarts the filter at its first state.
         s_first = self.state_of(next_state.obs)
@@ -833,10 +849,10 @@ class HLPSAgent:
             subgoal = last.subgoal
         reward = -safe_norm(z_next - subgoal)
         return Transition(
-            obs=jnp.concatenate([last.state, subgoal], -1),
+            obs=self.low_input(last.state, subgoal),
             action=last.action,
             reward=reward,
-            next_obs=jnp.concatenate([last.next_state, subgoal], -1),
+            next_obs=self.low_input(last.next_state, subgoal),
             discount=last.discount,
         )
 
@@ -981,12 +997,9 @@ class HLPSAgent:
         cands = jnp.clip(cands, -r, r)  # [C, B, d]
         goals = jnp.clip(z0[None] + cands, -cfg.subgoal_range, cfg.subgoal_range)
         c = cands.shape[0]
-        low_obs = jnp.concatenate(
-            [
-                jnp.broadcast_to(steps.state[None], (c,) + steps.state.shape),
-                jnp.broadcast_to(goals[:, :, None], (c, b, k, d)),
-            ],
-            axis=-1,
+        low_obs = self.low_input(
+            jnp.broadcast_to(steps.state[None], (c,) + steps.state.shape),
+            jnp.broadcast_to(goals[:, :, None], (c, b, k, d)),
         )
         mu = sac.act(state.low, low_obs, key, deterministic=True)  # [C, B, k, A]
         score = -jnp.sum(mask * jnp.sum(jnp.square(steps.action[None] - mu), -1), -1)
@@ -1041,17 +1054,19 @@ class HLPSAgent:
 
     def count_visits(self, explore: ExploreState, buffer: replay.ReplayState, key) -> ExploreState:
         """HESS's bookkeeping for the newest step of every env: its cell's visit count (φ_old),
-        the shortfall ‖z(s_{t+k}) − g‖ of subgoals whose segment just ended (in the subgoal's
-        cell), and fresh candidate states from the buffer."""
+        the shortfall ‖z(s_{t+k}) − g‖ of actively chosen subgoals whose segment just ended (in
+        the subgoal's cell; HESS scores only the count-selected ones, not the warm-up's uniform
+        or the policy's subgoals), and fresh candidate states from the buffer."""
         newest = jax.tree.map(lambda x: x[:, (buffer.head - 1) % buffer.capacity], buffer.data)
         cells = self.latent_cell(self.encode(explore.encoder_old, newest.next_state))
         goal_cells = self.latent_cell(newest.subgoal)
         shortfall = safe_norm(newest.z_next - newest.subgoal)
+        scored = newest.seg_end * newest.explored
         candidates = replay.sample(buffer, key, self.config.hess_candidates).state[:, 0]
         return explore.replace(
             counts=explore.counts.at[cells].add(1.0),
-            potential_sum=explore.potential_sum.at[goal_cells].add(newest.seg_end * shortfall),
-            potential_n=explore.potential_n.at[goal_cells].add(newest.seg_end),
+            potential_sum=explore.potential_sum.at[goal_cells].add(scored * shortfall),
+            potential_n=explore.potential_n.at[goal_cells].add(scored),
             candidates=candidates,
         )
 
