@@ -391,7 +391,9 @@ show that the pipeline runs, not the paper's result. Reproduce with
 `python -m experiments.paper EXPERIMENT --steps N --seeds S`, then `make figures`.
 The runs dated before 2026-12-18 used SAC networks of three hidden layers of 256 (the default
 then; now two, the paper's "three fully-connected layers" as the official code has them):
-each run's `config.json` (under `raw/`, where kept) names its networks.
+each run's `config.json` (under `raw/`, where kept) names its networks. In those runs the low
+level of the x, y methods (Oracle, HIRO, HRAC) also took its goal absolute (now relative to
+the torso, docs/methods.md), and HESS looked its counts up under the current φ.
 """
 
 
