@@ -67,7 +67,7 @@ eval: $(STAMP)
 	$(CACHE_ENV) $(PY) -m hlps_jax.evaluate --run $(RUN) $(ARGS)
 
 check-walls: $(STAMP)
-	$(PY) -m experiments.check_walls
+	$(PY) -m experiments.check_walls $(ARGS)
 
 # make train TASK=antpush AGENT=hlps STEPS=10000 SEEDS=1 RUN=name NOISE=0.1 REWARD=sparse
 #            IMAGE=true EVAL=5000 ARGS="--num-envs 64 ..."

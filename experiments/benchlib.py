@@ -208,5 +208,7 @@ def write_json(name: str, record: dict, out_dir: Path | None = None, tag: str = 
     out_dir.mkdir(parents=True, exist_ok=True)
     suffix = f"-{tag}" if tag else ""
     path = out_dir / f"{name}-{record['environment']['platform']}{suffix}.json"
-    path.write_text(json.dumps(record, indent=2, default=float) + "\n")
+    tmp = path.with_name(path.name + ".tmp")  # atomic: a killed run keeps the last JSON
+    tmp.write_text(json.dumps(record, indent=2, default=float) + "\n")
+    tmp.replace(path)
     return path

@@ -3,7 +3,7 @@ printing the evaluation curve. It passes (exit 0) when the mean eval-goal succes
 seeds reaches ``--target`` (0.8) at some evaluation within the step budget; a learning check
 anyone can run on a CPU, not a timed test.
 
-    python -m experiments.check_learning [--steps 100000] [--seeds 2] [--target 0.8]
+    python -m experiments.check_learning [--steps N] [--seeds 2] [--target 0.8]
         [--set hlps.k=5 --set num_envs=16 ...]
 """
 
@@ -35,6 +35,8 @@ def main(argv=None) -> int:
         help="dotted config override, e.g. hlps.high.learn_alpha=True (Python literals)",
     )
     args = parser.parse_args(argv)
+    if not 0.0 <= args.target <= 1.0:  # also refuses nan
+        parser.error(f"--target must be a success rate in [0, 1], got {args.target}")
     config = with_overrides(preset(args.task, args.agent), {"seeds": args.seeds, "seed": args.seed})
     for item in args.set:
         try:
@@ -56,18 +58,20 @@ def main(argv=None) -> int:
         f"seeds, {config.num_envs} envs, target eval success {args.target}"
     )
     t0 = time.perf_counter()
-    fn = train.make_train(config)
-    header = (
-        f"{'env_steps':>9} {'eval_goal':>9} {'random':>7} {'repr':>7} {'|z-g|':>7} "
-        f"{'k-dist':>7} {'drift':>7} {'steps/s':>8}"
-    )
-    print(header)
+    try:
+        fn = train.make_train(config)
+    except ValueError as err:  # e.g. an unknown task (envs.make lists the valid ones)
+        parser.error(str(err))
     best = 0.0
 
     def log(line):
         print(f"  {line}")
 
     _, rows = fn(log=log)
+    print(  # the table after the training log, not above it
+        f"{'env_steps':>9} {'eval_goal':>9} {'random':>7} {'repr':>7} {'|z-g|':>7} "
+        f"{'k-dist':>7} {'drift':>7} {'steps/s':>8}"
+    )
     by_step: dict[int, list] = {}
     for r in rows:
         by_step.setdefault(r["env_steps"], []).append(r)

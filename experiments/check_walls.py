@@ -75,24 +75,26 @@ def check(name: str, n: int, steps: int, chunk: int) -> dict:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    mazes = [t for t in envs.names() if t not in ("ant", "point", "pointmaze")]
-    parser.add_argument("--tasks", default=",".join(mazes))
+    mazes = [t for t in envs.TASKS if t != "ant"]  # the Ant mazes (the check reads env.maze)
+    parser.add_argument("--tasks", default=",".join(mazes), help="comma-separated Ant mazes")
     parser.add_argument("--envs", type=int, default=64)
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--chunk", type=int, default=250, help="steps per compiled program")
-    parser.add_argument("--out", default=None)
+    parser.add_argument("--out", default=None, help="folder for the JSON (results/bench)")
     args = parser.parse_args(argv)
     tasks = [t for t in args.tasks.split(",") if t]
     for t in tasks:
-        if t not in envs.names():
-            parser.error(f"unknown task {t!r}; valid: {', '.join(envs.names())}")
+        if t not in mazes:
+            parser.error(f"task {t!r} is not an Ant maze; valid: {', '.join(mazes)}")
     if min(args.envs, args.steps, args.chunk) <= 0 or args.chunk > args.steps:
         parser.error("--envs, --steps and --chunk must be positive, with --chunk <= --steps")
-    rows = []
+    env = benchlib.environment()
+    record = {"benchmark": "check_walls", "environment": env, "config": vars(args), "results": []}
+    rows = record["results"]
     for t in tasks:
         rows.append(check(t, args.envs, args.steps, args.chunk))
         print(rows[-1], flush=True)
-    env = benchlib.environment()
+        path = benchlib.write_json("check_walls", record, args.out)  # after every maze
     print(f"\ncheck-walls on {env['platform']} ({env['device_kind']})")
     benchlib.print_table(
         rows,
@@ -108,8 +110,7 @@ def main(argv=None) -> None:
             ("ok", "ok", ""),
         ],
     )
-    record = {"benchmark": "check_walls", "environment": env, "config": vars(args), "results": rows}
-    print(f"wrote {benchlib.write_json('check_walls', record, args.out)}")
+    print(f"wrote {path}")
     if not all(r["ok"] for r in rows):
         raise SystemExit("check-walls: a check failed (see the table)")
 

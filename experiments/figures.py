@@ -289,12 +289,9 @@ def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
     plt = _pyplot()
     first = rows[0]
     run = (first["task"], first["variant"], first["method"])
-    seed = min(int(float(r["seed"])) for r in rows)
-    rows = [
-        r
-        for r in rows
-        if int(float(r["seed"])) == seed and (r["task"], r["variant"], r["method"]) == run
-    ]
+    rows = [r for r in rows if (r["task"], r["variant"], r["method"]) == run]
+    seed = min(int(float(r["seed"])) for r in rows)  # the lowest seed of that run
+    rows = [r for r in rows if int(float(r["seed"])) == seed]
     stages = sorted({int(float(r["env_steps"])) for r in rows})
     if len(stages) > max_stages:
         stages = [stages[round(i)] for i in np.linspace(0, len(stages) - 1, max_stages)]

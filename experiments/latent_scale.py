@@ -28,6 +28,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -40,7 +41,7 @@ import optax
 
 import envs
 from experiments import latent_stats
-from hlps_jax import replay
+from hlps_jax import config, replay
 from hlps_jax.agents.hlps import HLPSAgent, HLPSConfig
 
 
@@ -110,10 +111,11 @@ def _row(steps: int, dist: dict, loss: float, z_before=None) -> dict:
     return {**row, "drift": drift}, z
 
 
-def train_encoder(buffer, env, far_cap: float, steps: int, report: int, seed: int = 0):
+def train_encoder(buffer, env, far_cap: float, steps: int, report: int, seed: int = 0, base=None):
     """Rows ``{steps, near, far, z, r2, loss, drift}`` every ``report`` encoder steps (and
-    at 0)."""
-    cfg = HLPSConfig(far_cap=far_cap)
+    at 0); ``steps`` is a multiple of ``report``. ``base``: the task's :class:`HLPSConfig`
+    (k, window, encoder settings; default the paper's), with ``far_cap`` replaced."""
+    cfg = dataclasses.replace(base or HLPSConfig(), far_cap=far_cap)
     agent = HLPSAgent.for_env(cfg, env)
     state = agent.create(jax.random.PRNGKey(seed))
     params, gp = state.encoder_params, state.gp
@@ -159,21 +161,37 @@ def main(argv=None) -> dict:
     for name in ("envs", "length", "steps", "report"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    if args.report > args.steps:
-        p.error(f"--report {args.report} must be <= --steps {args.steps}")
+    if args.report > args.steps or args.steps % args.report:
+        p.error(f"--steps {args.steps} must be a multiple of --report {args.report}")
     if not all(c >= 0 for c in caps):
         p.error(f"--caps must be comma-separated numbers >= 0 (0: uncapped), got {args.caps}")
+    base = config.preset(args.task, "hlps").hlps  # the task's k, window, encoder settings
+    if args.length < base.triplet_window:
+        p.error(
+            f"--length {args.length} is shorter than one triplet window "
+            f"(window + k - 1 = {base.triplet_window} steps for {args.task})"
+        )
     t0 = time.time()
     try:
         buffer, env = random_trajectories(args.task, args.envs, args.length)
     except ValueError as e:  # an unknown task (envs.make lists the valid ones), --length
         p.error(str(e))
     print(f"{args.task}: {args.envs} random-action trajectories of {args.length} steps")
-    record = {"task": args.task, "envs": args.envs, "length": args.length, "runs": {}}
+    record = {
+        "task": args.task,
+        "envs": args.envs,
+        "length": args.length,
+        "steps": args.steps,
+        "report": args.report,
+        "caps": caps,
+        "k": base.k,
+        "window": base.window,
+        "runs": {},
+    }
     head = ("far_cap", "steps", "|z_i-z_i+1|", "|z_i-z_i+k|", "|z|", "R2 xy", "drift", "loss")
     print("{:>8} {:>7} {:>12} {:>12} {:>8} {:>6} {:>8} {:>9}".format(*head))
     for cap in caps:
-        rows = train_encoder(buffer, env, cap, args.steps, args.report)
+        rows = train_encoder(buffer, env, cap, args.steps, args.report, base=base)
         record["runs"][str(cap)] = rows
         for r in rows:
             label = "none" if cap == 0 else f"{cap:g}"
@@ -185,7 +203,11 @@ def main(argv=None) -> dict:
     record["device"] = jax.devices()[0].device_kind
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(record, indent=1))
+        # NaN (the first row's loss and drift) as null: strict JSON
+        clean = json.loads(json.dumps(record), parse_constant=lambda _: None)
+        tmp = args.out.with_name(args.out.name + ".tmp")
+        tmp.write_text(json.dumps(clean, indent=1))
+        tmp.replace(args.out)
     return record
 
 

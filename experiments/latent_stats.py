@@ -6,8 +6,9 @@ back) and prints one row per evaluation and seed; ``--out`` writes the rows as J
 
 Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` random):
 
-- ``walk_fixed`` / ``walk_random``: the largest distance of the torso x, y from its start
-  in any episode (a low level that cannot walk stays below ≈ 1);
+- ``walk_fixed`` / ``walk_random``: the largest distance of the torso x, y from where it
+  stood after the first control step, in any episode (a low level that cannot walk stays
+  below ≈ 1);
 - ``closest_goal``: the closest approach to ``--goal`` in the fixed-goal episodes;
 - ``z_span``: the extent of the online latents z along each axis;
 - ``r2_x`` / ``r2_y``: R² of a linear fit of each latent axis on (x, y), 1 = the latent is
@@ -40,6 +41,8 @@ def load(source: Path) -> list[tuple[int, int, dict[str, np.ndarray]]]:
     if source.is_dir():
         for path in sorted(source.rglob("step*_seed*.npz")):
             m = NAME.search(path.name)
+            if not m:  # e.g. a step…_seed0.tmp.npz that a killed run left
+                continue
             with np.load(path) as data:
                 out.append((int(m[1]), int(m[2]), {k: data[k] for k in data.files}))
     else:
@@ -67,6 +70,10 @@ def r2_on_xy(z: np.ndarray, xy: np.ndarray) -> np.ndarray:
 def stats(arrays: dict[str, np.ndarray], goal: np.ndarray | None) -> dict[str, float]:
     """Diagnostics of one evaluation: ``z``, ``subgoal``, ``xy`` are ``[T, 2E, 2]``."""
     z, g, xy = arrays["z"], arrays["subgoal"], arrays["xy"]
+    if z.ndim != 3 or z.shape[-1] != 2 or g.shape != z.shape or xy.shape != z.shape:
+        raise ValueError(
+            f"z, subgoal, xy must all be [T, 2E, 2]; got {z.shape}, {g.shape}, {xy.shape}"
+        )
     e = xy.shape[1] // 2
     walk = np.linalg.norm(xy - xy[:1], axis=-1)  # [T, 2E]
     flat_z = z.reshape(-1, z.shape[-1])
@@ -98,8 +105,9 @@ def main(argv=None) -> int:
     if args.goal is not None:
         try:
             goal = np.array([float(v) for v in args.goal.split(",")])
-            assert goal.shape == (2,)
-        except (ValueError, AssertionError):
+            if goal.shape != (2,) or not np.all(np.isfinite(goal)):
+                raise ValueError(args.goal)
+        except ValueError:
             print(f"error: --goal {args.goal!r} must be two numbers x,y", file=sys.stderr)
             return 2
     try:

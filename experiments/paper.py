@@ -38,6 +38,7 @@ import csv
 import dataclasses
 import json
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -193,8 +194,10 @@ def latent_rows(run: Run, directory: Path) -> list[dict]:
     latent z, the subgoal in force and the true x, y."""
     out = []
     for path in sorted(directory.glob("step*_seed*.npz")):
-        stem = path.stem  # step000050000_seed0
-        step, seed = stem[4:].split("_seed")
+        m = re.fullmatch(r"step(\d+)_seed(\d+)\.npz", path.name)  # not a leftover .tmp.npz
+        if not m:
+            continue
+        step, seed = m[1], m[2]
         with np.load(path) as data:
             z, g, xy = data["z"][:, 0], data["subgoal"][:, 0], data["xy"][:, 0]
         for t in range(z.shape[0]):

@@ -215,6 +215,10 @@ def test_latent_figure_and_results_readme_from_csvs_alone(tmp_path):
     assert exp / "latents.png" in written and (exp / "latents.png").stat().st_size > 10_000
     fig = figures.plot_latents(figures.read_csv(exp / "latents.csv"), tmp_path / "l.png")
     assert len([ax for ax in fig.axes if ax.get_title().endswith("env steps")]) == 4  # stages
+    other = dict(latents[0], method="hess", seed=0)  # another run, with a seed hlps lacks
+    hlps_seed1 = [dict(r, seed=1) for r in latents]
+    fig = figures.plot_latents([*hlps_seed1, other], tmp_path / "l2.png")
+    assert len([ax for ax in fig.axes if ax.get_title().endswith("env steps")]) == 4
     readme = (results / "README.md").read_text()
     assert "| [latents](latents/table.md) | 3 | 5,000 | 3 | cpu (cpu) | 2026-12-13 |" in readme
     assert "- `latents`: `make x`" in readme  # a manifest's command is listed
@@ -230,6 +234,7 @@ def test_collect_concatenates_metrics_and_latents(tmp_path):
         w.writerows([[100, 0, 0.5], [200, 0, 0.75]])
     z = np.arange(12, dtype=np.float32).reshape(3, 2, 2)  # [T, episodes, d]
     np.savez(run_dir / "latents" / "step000000200_seed0.npz", z=z, subgoal=z + 1, xy=z - 1)
+    np.savez(run_dir / "latents" / "step000000300_seed0.tmp.npz", z=z)  # a killed write's
     n = paper.collect([run], tmp_path / "runs", tmp_path / "out")
     assert n == 2
     rows = figures.read_csv(tmp_path / "out" / "runs.csv")
@@ -392,7 +397,9 @@ def test_latent_scale_rejects_bad_input_before_any_work(capsys):
         (["--caps", "0,-1"], "--caps must be comma-separated numbers >= 0 (0: uncapped), got"),
         (["--caps", "two"], "--caps must be comma-separated numbers >= 0 (0: uncapped), got two"),
         (["--envs", "0"], "--envs must be >= 1, got 0"),
-        (["--report", "500", "--steps", "100"], "--report 500 must be <= --steps 100"),
+        (["--report", "500", "--steps", "100"], "--steps 100 must be a multiple of --report 500"),
+        (["--report", "2", "--steps", "3"], "--steps 3 must be a multiple of --report 2"),
+        (["--task", "pointmaze", "--length", "10"], "--length 10 is shorter than one triplet"),
         (["--task", "antmase"], "unknown task 'antmase'; valid tasks: antmaze"),
         (["--task", "pointmaze", "--length", "100"], "--length must be < the episode length 100"),
     ):
@@ -427,3 +434,20 @@ def test_hlo_kinds_counts_fusions_and_needs_the_cuda_plugin(capsys):
         with pytest.raises(SystemExit) as err:
             hlo_kinds.main(argv)
         assert err.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_check_walls_and_check_learning_refuse_bad_input_before_any_work(capsys):
+    """check-walls reads ``env.maze``: only the Ant mazes (its default list) are allowed;
+    check-learning names an unknown task and an impossible target in one line, exit 2."""
+    from experiments import check_learning, check_walls
+
+    for module, argv, message in (
+        (check_walls, ["--tasks", "reacher7dof"], "task 'reacher7dof' is not an Ant maze; valid:"),
+        (check_walls, ["--tasks", "point"], "valid: antmaze, antmaze_large, antpush, antfall, ant"),
+        (check_learning, ["--task", "antmase"], "unknown task 'antmase'; valid tasks: antmaze"),
+        (check_learning, ["--target", "1.5"], "--target must be a success rate in [0, 1]"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            module.main(argv)
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err

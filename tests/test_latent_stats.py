@@ -48,6 +48,7 @@ def test_reads_a_directory_and_a_tgz_alike(tmp_path, capsys):
     d.mkdir()
     for step, seed in [(100, 0), (100, 1), (200, 0)]:
         np.savez(d / f"step{step:09d}_seed{seed}.npz", **synthetic())
+    np.savez(d / "step000000300_seed0.tmp.npz", **synthetic())  # a killed run's leftover
     with tarfile.open(tmp_path / "latents.tgz", "w:gz") as tar:
         tar.add(d, arcname="latents")
     for source in (d, tmp_path / "latents.tgz"):
@@ -61,13 +62,18 @@ def test_reads_a_directory_and_a_tgz_alike(tmp_path, capsys):
 
 def test_bad_input_is_an_error(tmp_path, capsys):
     assert latent_stats.main([str(tmp_path / "missing")]) == 2
-    assert latent_stats.main([str(tmp_path), "--goal", "1"]) == 2
-    assert "two numbers" in capsys.readouterr().err
+    for goal in ("1", "1,2,3", "nan,0"):
+        assert latent_stats.main([str(tmp_path), "--goal", goal]) == 2
+        assert "two numbers" in capsys.readouterr().err
     assert latent_stats.main([str(tmp_path)]) == 2  # no npz
     assert "no step" in capsys.readouterr().err
     (tmp_path / "broken.tgz").write_bytes(b"not a tar archive")
     assert latent_stats.main([str(tmp_path / "broken.tgz")]) == 2
     assert "not readable latents" in capsys.readouterr().err
+    flat = {k: v[..., :1] for k, v in synthetic().items()}  # a one-axis latent
+    np.savez(tmp_path / "step000000100_seed0.npz", **flat)
+    assert latent_stats.main([str(tmp_path)]) == 2
+    assert "[T, 2E, 2]" in capsys.readouterr().err
     np.savez(tmp_path / "step000000001_seed0.npz", z=np.zeros((2, 2, 2)))  # no xy
     assert latent_stats.main([str(tmp_path)]) == 2
     assert "with z, subgoal and xy" in capsys.readouterr().err
