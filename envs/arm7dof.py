@@ -17,9 +17,10 @@ The arm is the PR2-like right arm of PETS' ``reacher3d.xml`` / ``pusher.xml``, w
 Observation ``[qpos[:7], qvel[:7], ee (3), goal (3)]`` (reacher, 20) or ``[qpos[:7], qvel[:7],
 xpos(tips_arm) (3), xpos(object) (3), goal (3)]`` (pusher, 23): the goal is always the last 3.
 ``metrics["distance"]`` is ‖achieved − goal‖ at every step; ``metrics["success"]`` is 1 only on
-the final step of an episode (``t == episode_length``) when the distance is ≤ 0.25, so the
-trainer's "max over the episode" is the paper's final-step success. The sparse reward (the
-default) is 1 at every step within 0.25 of the goal, else 0; dense is −0.1·distance.
+the final step of an episode (``t >= episode_length``, the step that sets ``done``) when the
+distance is ≤ 0.25, so the trainer's "max over the episode" is the paper's final-step
+success. The sparse reward (the default) is 1 at every step within 0.25 of the goal, else 0;
+dense is −0.1·distance.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from brax.envs.base import State
 from mujoco import mjx
 
 from envs.base import MjxGoalEnv, check_precision, physics_frames
-from envs.maze_env import check_task_options
+from envs.maze_env import check_task_options, is_integer, is_real
 
 SUCCESS_RADIUS = 0.25
 # PETS' cylinder density; so light (1.3e-8 kg) that MuJoCo 3 makes its contact with the fork
@@ -278,7 +279,8 @@ class Arm7DofEnv(MjxGoalEnv):
       matmul_precision: the physics' matmul precision whatever the global default
         (``"highest"``; ``envs.base.physics_frames``).
       object_density: the pusher's cylinder density (``None``: PETS' 1e-5, which barely moves
-        under MuJoCo 3; e.g. 50 gives a 0.04 kg cylinder that the fork pushes).
+        under MuJoCo 3; e.g. 50 gives a 0.065 kg object, the 0.039 kg cylinder and its 0.026 kg
+        invisible sphere, that the fork pushes).
     """
 
     # Programs that step this env on the CPU compile with these options (see above).
@@ -301,18 +303,20 @@ class Arm7DofEnv(MjxGoalEnv):
         check_task_options(reward, 0.0, episode_length)
         if integrator is not None and integrator not in INTEGRATORS:
             raise ValueError(f"integrator {integrator!r}: allowed {tuple(INTEGRATORS)}")
-        if timestep is not None and not timestep > 0:
-            raise ValueError(f"timestep must be > 0, got {timestep}")
+        if timestep is not None and (not is_real(timestep) or not timestep > 0):
+            raise ValueError(f"timestep must be a number > 0, got {timestep!r}")
         for name, value in (("frame_skip", frame_skip), ("solver_iterations", solver_iterations)):
-            if value is not None and int(value) < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
+            if value is not None and (not is_integer(value) or value < 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         self.task = task
         self.matmul_precision = check_precision(matmul_precision)
         self.reward_type = reward
         self._episode_length = int(episode_length or EPISODE_LENGTH)
         self.frame_skip = int(frame_skip or ARMS[task]["physics"][2])
         self.success_radius = SUCCESS_RADIUS
-        if object_density is not None and not (task == "pusher" and object_density > 0):
+        if object_density is not None and not (
+            task == "pusher" and is_real(object_density) and object_density > 0
+        ):
             raise ValueError(
                 f"object_density {object_density}: only the pusher has an object; allowed > 0"
             )

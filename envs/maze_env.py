@@ -9,6 +9,8 @@ every step for the xy noise) and ``t`` (steps since reset); ``metrics`` hold ``d
 
 from __future__ import annotations
 
+import numbers
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -26,14 +28,31 @@ REWARDS = ("dense", "sparse")
 VIEW = 5  # top-down view: VIEW × VIEW cells of size S, 3 channels
 
 
-def check_task_options(reward: str, xy_noise: float, episode_length: int | None) -> None:
-    """The options every task shares: raise ``ValueError`` naming the bad one."""
+def check_task_options(
+    reward: str, xy_noise: float, episode_length: int | None, **flags: bool
+) -> None:
+    """The options every task shares, and its on/off ``flags`` (``random_start=…``,
+    ``image=…``): raise ``ValueError`` naming the bad one. Types are checked, not coerced
+    (``random_start="false"`` or ``episode_length=2.7`` would otherwise pass as True / 2)."""
     if reward not in REWARDS:
         raise ValueError(f"reward {reward!r}: allowed {REWARDS}")
-    if not xy_noise >= 0:
-        raise ValueError(f"xy_noise must be >= 0, got {xy_noise}")
-    if episode_length is not None and int(episode_length) < 1:
-        raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+    if not is_real(xy_noise) or not xy_noise >= 0:
+        raise ValueError(f"xy_noise must be a number >= 0, got {xy_noise!r}")
+    if episode_length is not None and (not is_integer(episode_length) or episode_length < 1):
+        raise ValueError(f"episode_length must be an integer >= 1, got {episode_length!r}")
+    for name, value in flags.items():
+        if not isinstance(value, (bool, np.bool_)):
+            raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
+def is_real(value) -> bool:
+    """A real number, not a bool (``True`` as a noise σ or a step size is a mistake)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def is_integer(value) -> bool:
+    """An integer, not a bool nor a float (``2.7`` steps would be truncated silently)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
 
 
 def sample_in_cells(rng: jax.Array, centers: jax.Array, half: float) -> jax.Array:
@@ -80,7 +99,7 @@ class AntMazeEnv(MjxGoalEnv):
         episode_length: int | None = None,
         physics: ant.Physics | None = None,
     ):
-        check_task_options(reward, xy_noise, episode_length)
+        check_task_options(reward, xy_noise, episode_length, random_start=random_start, image=image)
         self.task = task
         self._episode_length = int(episode_length or task.episode_length)
         self.reward_type = reward

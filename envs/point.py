@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 
 from envs.base import GoalEnv
-from envs.maze_env import check_task_options
+from envs.maze_env import check_task_options, is_real
 
 
 class PointMassEnv(GoalEnv):
@@ -81,7 +81,14 @@ class PointEnv(PointMassEnv):
         max_step: float = 0.4,
         success_radius: float = 0.3,
     ):
-        check_task_options(reward, xy_noise, episode_length)
+        check_task_options(reward, xy_noise, episode_length, random_start=random_start)
+        for name, value in (
+            ("size", size),
+            ("max_step", max_step),
+            ("success_radius", success_radius),
+        ):
+            if not is_real(value) or not value > 0:
+                raise ValueError(f"{name} must be a number > 0, got {value!r}")
         self.reward_type = reward
         self.xy_noise = float(xy_noise)
         self.random_start = bool(random_start)

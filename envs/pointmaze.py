@@ -24,7 +24,7 @@ import numpy as np
 from brax.envs.base import State
 
 from envs.maze import Maze
-from envs.maze_env import SUCCESS_RADIUS, check_task_options, sample_in_cells
+from envs.maze_env import SUCCESS_RADIUS, check_task_options, is_real, sample_in_cells
 from envs.point import PointMassEnv
 from envs.tasks import TASKS
 
@@ -56,7 +56,8 @@ class PointMazeEnv(PointMassEnv):
         uniformly over the free cells at training resets; :meth:`reset_eval` starts at the
         origin with ``eval_goal`` (0, 8).
       episode_length: time limit in steps (default 100).
-      max_step: the largest move per axis per step, ``0 < max_step <= S`` (4).
+      max_step: the largest move per axis per step, ``0 < max_step < S`` (4; a move of a
+        whole cell would jump a one-cell wall).
     """
 
     def __init__(
@@ -67,11 +68,15 @@ class PointMazeEnv(PointMassEnv):
         episode_length: int | None = None,
         max_step: float = 1.0,
     ):
-        check_task_options(reward, xy_noise, episode_length)
+        check_task_options(reward, xy_noise, episode_length, random_start=random_start)
         self.maze = Maze.create(TASK.grid, TASK.scaling)
         s = self.maze.scaling
-        if not 0 < max_step <= s:
-            raise ValueError(f"max_step must be in (0, {s:g}] (one cell), got {max_step}")
+        # < one cell: only a move's end point is tested, and a move of exactly S from one
+        # face of a one-cell wall lands on the other face (both count as free)
+        if not is_real(max_step) or not 0 < max_step < s:
+            raise ValueError(
+                f"max_step must be a number in (0, {s:g}) (under one cell), got {max_step!r}"
+            )
         self.reward_type = reward
         self.xy_noise = float(xy_noise)
         self.random_start = bool(random_start)

@@ -330,9 +330,11 @@ def test_unknown_and_bad_options_raise_naming_the_valid_ones():
         envs.make("pusher7dof", reward="shaped")
     with pytest.raises(ValueError, match="integrator 'rk5'.*rk4"):
         envs.make("reacher7dof", integrator="rk5")
-    with pytest.raises(ValueError, match="frame_skip must be >= 1"):
+    with pytest.raises(ValueError, match="frame_skip must be an integer >= 1"):
         envs.make("reacher7dof", frame_skip=0)
-    with pytest.raises(ValueError, match="episode_length must be >= 1"):
+    with pytest.raises(ValueError, match="frame_skip must be an integer >= 1, got 2.9"):
+        envs.make("reacher7dof", frame_skip=2.9)  # not truncated to 2
+    with pytest.raises(ValueError, match="episode_length must be an integer >= 1"):
         envs.make("reacher7dof", episode_length=0)
 
 

@@ -275,10 +275,12 @@ def test_fall_success_uses_height():
 def test_maze_grid_api_errors():
     with pytest.raises(ValueError, match="reward 'shaped'"):
         envs.make("antmaze", reward="shaped")
-    with pytest.raises(ValueError, match="xy_noise must be >= 0"):
+    with pytest.raises(ValueError, match="xy_noise must be a number >= 0"):
         envs.make("antmaze", xy_noise=-1.0)
-    with pytest.raises(ValueError, match="episode_length must be >= 1"):
+    with pytest.raises(ValueError, match="episode_length must be an integer >= 1"):
         envs.make("antmaze", episode_length=0)
+    with pytest.raises(ValueError, match="image must be True or False, got 'yes'"):
+        envs.make("antmaze", image="yes")  # not coerced to True
     assert maze_lib.Maze.create(maze_lib.FALL, 4).elevated
 
 

@@ -68,12 +68,18 @@ def test_registration_defaults_and_option_errors():
         envs.make("pointmaze", image=True)
     with pytest.raises(ValueError, match=r"valid: reward, xy_noise, random_start, episode_length$"):
         envs.make("point", max_step=1.0)  # 'point' keeps its own option list
+    with pytest.raises(ValueError, match="size must be a number > 0, got -1"):
+        envs.point.PointEnv(size=-1)
     for bad, match in [
         ({"reward": "shaped"}, "reward 'shaped'"),
-        ({"xy_noise": -0.1}, "xy_noise must be >= 0"),
-        ({"episode_length": 0}, "episode_length must be >= 1"),
-        ({"max_step": 0.0}, r"max_step must be in \(0, 4\]"),
-        ({"max_step": 4.5}, r"max_step must be in \(0, 4\]"),
+        ({"xy_noise": -0.1}, "xy_noise must be a number >= 0"),
+        ({"xy_noise": True}, "xy_noise must be a number >= 0, got True"),
+        ({"episode_length": 0}, "episode_length must be an integer >= 1"),
+        ({"episode_length": 2.7}, "episode_length must be an integer >= 1, got 2.7"),
+        ({"random_start": "false"}, "random_start must be True or False, got 'false'"),
+        ({"max_step": 0.0}, r"max_step must be a number in \(0, 4\)"),
+        # a whole cell would jump the U's one-cell wall: (0, 2) + 4 lands on (0, 6), free
+        ({"max_step": 4.0}, r"max_step must be a number in \(0, 4\) \(under one cell\)"),
     ]:
         with pytest.raises(ValueError, match=match):
             envs.make("pointmaze", **bad)
