@@ -1,8 +1,11 @@
 """Atomic orbax checkpoints of a whole training state (agent, replay buffers, env states, rng).
 
-The state is saved as its flat list of leaves (plus a JSON record); restoring needs a
-state of the same structure (``jax.eval_shape`` of the init function gives one for free) and
-rebuilds the pytree from its treedef. Orbax writes each step into a temporary directory and
+The state is saved as its flat list of leaves (plus a JSON record that also lists every
+leaf's path, e.g. ``.agent.low.actor_params['params']['Dense_0']['kernel']``); restoring needs
+a state of the same structure (``jax.eval_shape`` of the init function gives one for free),
+refuses one whose leaf shapes or paths differ (two fields of one shape swapped by another
+version would otherwise load silently into each other), and rebuilds the pytree from its
+treedef. Orbax writes each step into a temporary directory and
 renames it when complete, so a kill during a save leaves the previous checkpoint as the
 latest one.
 """
@@ -18,6 +21,14 @@ import orbax.checkpoint as ocp
 
 def _key(i: int) -> str:
     return f"leaf_{i:05d}"
+
+
+PATHS = "_leaf_paths"  # the record's key for the leaf paths (not returned by restore)
+
+
+def leaf_paths(tree) -> list[str]:
+    """``jax.tree_util.keystr`` of every leaf of ``tree``, in leaf order."""
+    return [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
 
 
 class Checkpointer:
@@ -78,7 +89,8 @@ class Checkpointer:
         self.manager.save(
             int(step),
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave(items), meta=ocp.args.JsonSave(meta)
+                state=ocp.args.StandardSave(items),
+                meta=ocp.args.JsonSave({**meta, PATHS: leaf_paths(state)}),
             ),
             force=True,
         )
@@ -138,7 +150,19 @@ class Checkpointer:
                     f"checkpoint {step} leaf {i} is {v.shape} {v.dtype}, expected "
                     f"{x.shape} {x.dtype}: the run's configuration changed"
                 )
-        return jax.tree.unflatten(treedef, values), dict(restored.meta)
+        meta = dict(restored.meta)
+        saved_paths = meta.pop(PATHS, None)  # None: written before the paths were recorded
+        if saved_paths is not None:
+            here = leaf_paths(like)
+            for i, (a, b) in enumerate(zip(saved_paths, here, strict=True)):
+                if a != b:
+                    raise ValueError(
+                        f"checkpoint {step} under {self.directory} does not fit this run's "
+                        f"state: array {i} is {a} there, {b} here. The configuration or the "
+                        "version of hlps-jax that wrote it differs; resume with the same "
+                        "ones, or start a new run directory"
+                    )
+        return jax.tree.unflatten(treedef, values), meta
 
 
 def latest_step(directory: str | os.PathLike) -> int | None:

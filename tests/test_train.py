@@ -171,6 +171,10 @@ def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path)
     reshaped = [jnp.zeros((first.size + 1,), first.dtype), *rest]
     with pytest.raises(ValueError, match=r"leaf_00000 is \(\) int32 there, \(2,\) int32 here"):
         fresh.restore(jax.eval_shape(lambda: reshaped))
+    # Same shapes, another structure (two same-shaped fields swapped, say): the paths differ.
+    renamed = {"state": state}
+    with pytest.raises(ValueError, match=r"array 0 is (\S+) there, \['state'\]\1 here"):
+        fresh.restore(jax.eval_shape(lambda: renamed))
     # The layout fits but the array files are damaged: "could not be read", not "does not fit".
     for f in (tmp_path / "ckpt" / "5" / "state").rglob("d/*"):
         f.write_bytes(b"junk")
