@@ -152,6 +152,23 @@ def main(argv=None) -> int:
     except ValueError as err:
         sys.stderr.write(f"python -m hlps_jax.evaluate: error: {err}\n")
         return 2
+    # Renderer checks before the compile. MuJoCo draws the tasks with a model (the Ant and arm
+    # tasks); the top-down view draws x, y in a maze or on the point's plane (an arm's qpos
+    # are angles).
+    has_model = getattr(programs.env, "mj_model", None) is not None
+    topdown_ok = not has_model or getattr(programs.env, "maze", None) is not None
+    if args.renderer == "mujoco" and not has_model:
+        sys.stderr.write(
+            f"python -m hlps_jax.evaluate: error: --renderer mujoco: {config.task} has no "
+            "MuJoCo model; allowed: auto or topdown\n"
+        )
+        return 2
+    if args.renderer == "topdown" and not topdown_ok:
+        sys.stderr.write(
+            f"python -m hlps_jax.evaluate: error: --renderer topdown draws maze and point "
+            f"tasks, not {config.task}; allowed: auto or mujoco\n"
+        )
+        return 2
     _, evaluate = programs.compiled(state, full=False)  # the evaluation program alone
     evals, _ = jax.device_get(evaluate(state.seeds.agent, programs.eval_key(env_steps)))
     print(f"{run_dir}: {config.agent} on {config.task}, checkpoint at {env_steps} env steps")
@@ -164,20 +181,6 @@ def main(argv=None) -> int:
     agent_state = jax.tree.map(lambda x: x[args.seed_index], state.seeds.agent)
     xy, qpos, success = rollout(programs, agent_state, programs.eval_key(env_steps))
     frames = None
-    # The top-down view draws x, y in a maze or on the point's plane (an arm's qpos are angles).
-    topdown_ok = qpos is None or getattr(programs.env, "maze", None) is not None
-    if args.renderer == "mujoco" and qpos is None:
-        sys.stderr.write(
-            f"python -m hlps_jax.evaluate: error: --renderer mujoco: {config.task} has no "
-            "MuJoCo model; allowed: auto or topdown\n"
-        )
-        return 2
-    if args.renderer == "topdown" and not topdown_ok:
-        sys.stderr.write(
-            f"python -m hlps_jax.evaluate: error: --renderer topdown draws maze and point "
-            f"tasks, not {config.task}; allowed: auto or mujoco\n"
-        )
-        return 2
     if args.renderer in ("auto", "mujoco") and qpos is not None:
         import envs
 

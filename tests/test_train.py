@@ -409,4 +409,6 @@ def test_evaluate_refuses_the_mujoco_renderer_for_a_task_without_a_model(
     out = tmp_path / "x.gif"
     rc = evaluate.main(["--run", str(point_run["dir"]), "--renderer", "mujoco", "--out", str(out)])
     assert rc == 2 and not out.exists()
-    assert "--renderer mujoco: point has no MuJoCo model" in capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert "--renderer mujoco: point has no MuJoCo model" in captured.err
+    assert "checkpoint at" not in captured.out  # refused before the evaluation ran
