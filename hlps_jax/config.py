@@ -100,11 +100,14 @@ class TrainConfig:
     whose latest checkpoint initialises this run's encoder, GP layer and low-level learner
     (the paper's transfer, e.g. Ant Fall → Ant Push); everything else starts fresh.
     ``time_limit``: wall seconds for one call of the trainer, compile included (0: none). The
-    run stops at the last evaluation-interval boundary whose next interval (timed as the one
-    before, its evaluation and checkpoint included) would overrun it, with a checkpoint, so
-    the same command resumes it; for time-boxed jobs (a 9-minute GPU command, a cluster slot)
-    instead of a kill that loses the interval in flight. Not part of a run's identity: a run
-    resumes under any ``time_limit``.
+    run stops at the last evaluation-interval boundary whose next interval would overrun it
+    (forecast from the one before: its seconds per training step times the next one's steps,
+    plus its evaluation and checkpoint time), with a checkpoint, so the same command resumes
+    it. The first interval of a call always runs (nothing to forecast from yet), so compile
+    plus one interval should fit. Several processes stop together (process 0 decides). For
+    time-boxed jobs (a 9-minute GPU command, a cluster slot) instead of a kill that loses
+    the interval in flight. Not part of a run's identity: a run resumes under any
+    ``time_limit``.
     ``devices``: ``"1"`` (default), ``"all"`` or a count: the run is sharded over that many
     devices (``jax.sharding``) on a ``("seeds", "envs")`` mesh: the seeds over
     ``gcd(seeds, devices)`` of them, each seed's envs (env states, per-env carries, replay

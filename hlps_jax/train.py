@@ -516,6 +516,15 @@ class Programs:
         return jax.random.fold_in(base, env_steps)
 
 
+def forecast_interval_s(step_s: float, overhead_s: float, steps: int) -> float:
+    """``--time-limit``'s forecast of an interval of ``steps`` training steps: the previous
+    interval's seconds per step times ``steps``, plus its fixed part (evaluation, logs,
+    checkpoint), which does not grow with the steps. Scaling the previous interval's whole
+    time instead would forecast a full interval after a short one (a resume inside an
+    interval) as nearly free."""
+    return step_s * steps + overhead_s
+
+
 def gather(tree):
     """Host copies (NumPy) of a pytree of arrays; with several processes every process gets
     the whole of each global array (``process_allgather``), not only its own slices."""
@@ -659,14 +668,22 @@ def make_train(config: TrainConfig, env=None, agent=None):
         bar = _progress(progress, total * n_envs, step * n_envs)
         t_start = time.perf_counter()
         intervals_done = 0
-        last_interval_s = None  # the previous interval's wall time, eval and save included
+        # --time-limit's forecast of the next interval, from the previous one: its training
+        # seconds per step (the interval may have been short: a resume, an uneven end) and
+        # its fixed part (evaluation, logs, checkpoint). None before the first interval.
+        step_s = overhead_s = None
         try:
             while step < total:
                 n = min((step // per_interval + 1) * per_interval, total) - step
                 t0 = time.perf_counter()
-                if limit and last_interval_s is not None:
-                    predicted = last_interval_s * n / per_interval
-                    if t0 - t_call + predicted > limit:
+                if limit and step_s is not None:
+                    predicted = forecast_interval_s(step_s, overhead_s, n)
+                    stop = t0 - t_call + predicted > limit
+                    if jax.process_count() > 1:  # one decision (process 0's clock) for all
+                        from jax.experimental import multihost_utils
+
+                        stop = bool(multihost_utils.broadcast_one_to_all(np.bool_(stop)))
+                    if stop:
                         if checkpointer is not None and last_ckpt != step:
                             checkpointer.save(
                                 step, state, {"env_steps": step * n_envs, "step": step}
@@ -708,7 +725,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
                 ):
                     checkpointer.save(step, state, {"env_steps": env_steps, "step": step})
                     last_ckpt = step
-                last_interval_s = time.perf_counter() - t0
+                step_s, overhead_s = dt / n, time.perf_counter() - t0 - dt
                 success = np.mean([r["success_eval_goal"] for r in rows])
                 if bar is not None:
                     bar.update(env_steps, sps, success)

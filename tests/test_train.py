@@ -132,6 +132,13 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(point_run, tmp_path):
     assert steps == [1204, 1204, 2000, 2000, 4000, 4000]
 
 
+def test_time_limit_forecast_scales_the_training_not_the_evaluation():
+    # after a 1-step interval (0.07 s of training, 0.5 s of evaluation and checkpoint), a
+    # 500-step one takes 35 s + 0.5 s, not 500 x 0.57 s nor 0.57 s
+    assert train.forecast_interval_s(0.07, 0.5, 500) == pytest.approx(35.5)
+    assert train.forecast_interval_s(0.01, 2.0, 0) == pytest.approx(2.0)
+
+
 def test_time_limit_stops_at_an_interval_boundary_with_a_checkpoint_and_resumes(
     point_run, tmp_path
 ):
