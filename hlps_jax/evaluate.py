@@ -127,6 +127,9 @@ def write_gif(frames, path: Path, fps: int = 25) -> None:
 
 
 def main(argv=None) -> int:
+    from hlps_jax.train import import_envs
+
+    import_envs()  # MJX's warp import lines to stderr: stdout holds the results alone
     parser = argparse.ArgumentParser(
         prog="python -m hlps_jax.evaluate", description=__doc__.split("\n")[0]
     )
