@@ -385,16 +385,14 @@ class Programs:
         warm = env_steps + n >= cfg.learning_starts
         agent_state, update_metrics, n_updates = branch(warm, learn, wait, s.agent)
 
-        done = next_state.done
-        ret = s.episode_return + next_state.reward
-        reached = jnp.maximum(s.episode_success, next_state.metrics["success"])
+        episode_return, episode_success, finished = episode_totals(
+            s.episode_return, s.episode_success, next_state
+        )
         out = {
             **{k: v * (n_updates > 0) for k, v in update_metrics.items()},
             "update_steps": (n_updates > 0).astype(jnp.float32),
             "updates": n_updates,
-            "episodes": jnp.sum(done),
-            "return_sum": jnp.sum(ret * done),
-            "success_sum": jnp.sum(reached * done),
+            **finished,
             **{k: jnp.sum(v) for k, v in info.items()},
         }
         new = s.replace(
@@ -403,8 +401,8 @@ class Programs:
             env_state=next_state,
             carry=carry,
             rng=rng,
-            episode_return=ret * (1.0 - done),
-            episode_success=reached * (1.0 - done),
+            episode_return=episode_return,
+            episode_success=episode_success,
         )
         return new, out
 
@@ -514,6 +512,28 @@ class Programs:
         """Evaluation's own key: independent of the training stream."""
         base = jax.random.fold_in(jax.random.PRNGKey(self.config.seed), EVAL_SALT)
         return jax.random.fold_in(base, env_steps)
+
+
+def episode_totals(episode_return, episode_success, next_state):
+    """The training episodes' running totals after one env step, and what the episodes that
+    just ended add to the interval's log.
+
+    ``episode_return``/``episode_success`` ``[N]``: the return so far and whether success was
+    reached so far; ``next_state``: the auto-reset env state after the step (its ``reward``,
+    ``done`` and ``metrics["success"]`` are the step's, before the reset). Returns
+    ``(episode_return, episode_success, sums)``: the totals carried into the next step (0
+    where an episode ended) and ``sums = {"episodes", "return_sum", "success_sum"}`` over
+    the ended episodes, the step's own reward and success included.
+    """
+    done = next_state.done
+    ret = episode_return + next_state.reward
+    reached = jnp.maximum(episode_success, next_state.metrics["success"])
+    sums = {
+        "episodes": jnp.sum(done),
+        "return_sum": jnp.sum(ret * done),
+        "success_sum": jnp.sum(reached * done),
+    }
+    return ret * (1.0 - done), reached * (1.0 - done), sums
 
 
 def forecast_interval_s(step_s: float, overhead_s: float, steps: int) -> float:

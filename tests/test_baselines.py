@@ -209,6 +209,35 @@ def test_hrac_keys_repeat_no_split_of_the_same_key():
     assert np.array_equal(jax.random.fold_in(k, 1), jax.random.split(k)[1])
 
 
+def test_hrac_penalty_is_the_hinged_adjacency_distance_to_the_clipped_subgoal(rng):
+    """HRAC's actor penalty ``λ·mean max(0, ‖ψ(s_xy) − ψ(clip(s_xy + a))‖ − 1.1)``, against a
+    float64 NumPy forward pass of ψ; the subgoal range is set small enough to clip."""
+    agent = make_agent("hrac", subgoal_range=3.0)
+    coeff = agent.config.adjacency_coeff
+    assert coeff > 0
+    params = agent.create(jax.random.PRNGKey(0)).adjacency.params
+    # Scale ψ's output layer so that about half of the distances pass the 1.1 hinge.
+    params = jax.tree.map(lambda x: x, params)
+    params["params"]["Dense_1"]["kernel"] = params["params"]["Dense_1"]["kernel"] * 0.3
+    obs = rng.uniform(-2.5, 2.5, (64, agent.state_size + agent.goal_dim)).astype(np.float32)
+    action = rng.uniform(-2.0, 2.0, (64, 2)).astype(np.float32)
+    got = float(agent.adjacency_penalty(params)(jnp.asarray(obs), jnp.asarray(action)))
+
+    p = jax.tree.map(lambda x: np.asarray(x, np.float64), params["params"])
+
+    def psi(x):
+        h = np.maximum(0.0, x @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"])
+        return h @ p["Dense_1"]["kernel"] + p["Dense_1"]["bias"]
+
+    xy = obs[:, :2].astype(np.float64)
+    goal = np.clip(xy + action, -3.0, 3.0)
+    assert np.any(np.abs(xy + action) > 3.0)  # the clip is exercised
+    dist = np.linalg.norm(psi(xy) - psi(goal), axis=-1)
+    assert 0.2 < np.mean(dist > 1.1) < 0.8  # so is the hinge
+    want = coeff * np.mean(np.maximum(0.0, dist - 1.1))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
 def test_adjacency_loss_matches_numpy(rng):
     a, b = rng.normal(size=(2, 32, 5)).astype(np.float32)
     label = rng.integers(0, 2, 32)
@@ -315,6 +344,32 @@ def test_hess_subgoal_is_the_least_visited_candidate_within_reach():
     carry = carry.replace(success_rate=jnp.ones(n))
     _, explored = agent.explore_action(state, carry, z, policy, jax.random.PRNGKey(5), 0)
     assert float(explored.sum()) == 0.0
+
+
+def test_hess_stability_weight_and_old_encoder_refresh_follow_their_schedules():
+    agent = make_agent("hess", hess_refresh_every=100, hess_stability_switch=1000)
+    lo, hi = agent.config.hess_stability
+    assert lo < hi
+    weight = jax.jit(agent.hess_stability_weight)
+    for env_steps, want in ((0, lo), (999, lo), (1000, hi), (5000, hi)):
+        assert float(weight(jnp.int32(env_steps))) == np.float32(want), env_steps
+    state = agent.create(jax.random.PRNGKey(0))
+    new = agent.create(jax.random.PRNGKey(1)).encoder_params
+    old = state.explore.encoder_old
+    assert not leaves_equal(new, old)
+    refresh = jax.jit(agent.refresh_old_encoder, static_argnums=3)
+    # due() counts the multiples of 100 in (e, e + 4]: from 98 or 296 one; from 100 or 195 none.
+    assert leaves_equal(refresh(state.explore, new, jnp.int32(98), 4).encoder_old, new)
+    assert leaves_equal(refresh(state.explore, new, jnp.int32(296), 4).encoder_old, new)
+    for start in (100, 195):
+        assert leaves_equal(refresh(state.explore, new, jnp.int32(start), 4).encoder_old, old)
+
+
+def leaves_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(
+        np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True)
+    )
 
 
 # --- every method end to end -------------------------------------------------------------

@@ -69,8 +69,10 @@ def agent_rollout():
             before = carry
             action, carry = agent.act(state, carry, env_state, k, jnp.int32(10**6))
             nxt = wrapped.step(env_state, action)
-            carry, item, _ = agent.observe(state, carry, env_state, action, nxt)
+            carry, item, info = agent.observe(state, carry, env_state, action, nxt)
             record = {
+                **info,
+                "z_next": item[0].z_next,
                 "seg_step": before.seg_step,
                 "z": before.kalman.z_mean,
                 "state": agent.state_of(env_state.obs),
@@ -136,6 +138,17 @@ def test_high_level_transitions_sum_the_segment_rewards(agent_rollout):
     np.testing.assert_allclose(
         high.data.reward[no_success, 0], rec["reward"][: ends[0] + 1, no_success].sum(0), rtol=1e-5
     )
+
+
+def test_logged_subgoal_distance_is_taken_at_segment_ends_only(agent_rollout):
+    rec = agent_rollout["rec"]
+    t = np.arange(STEPS) % EPISODE
+    seg_end = np.repeat(((t % K == K - 1) | (t == EPISODE - 1))[:, None], N, 1)
+    np.testing.assert_array_equal(rec["segments"], seg_end)
+    gap = np.linalg.norm(rec["z_next"].astype(np.float64) - rec["subgoal"], axis=-1)
+    assert gap[seg_end].min() > 1e-3 and gap[~seg_end].min() > 1e-3
+    np.testing.assert_allclose(rec["subgoal_distance_sum"], gap * seg_end, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(rec["explored_sum"], 0.0)  # HLPS never explores by count
 
 
 def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(agent_rollout):

@@ -95,6 +95,41 @@ def test_point_task_is_learned_within_the_budget(point_run):
     assert np.all(before["return_eval_goal"] < max(r["return_eval_goal"] for r in final) - 5)
 
 
+def test_episode_totals_include_the_last_step_of_every_ended_episode():
+    """train_return / train_success of the log: a float64 loop over a random step stream in
+    which some episodes succeed only on their last step."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    steps, n = 30, 6
+    reward = rng.normal(size=(steps, n))
+    done = rng.uniform(size=(steps, n)) < 0.15
+    done[-1] = True
+    success = (rng.uniform(size=(steps, n)) < 0.05) | (done & (rng.uniform(size=(steps, n)) < 0.5))
+    totals = jax.jit(
+        lambda ret, reached, reward, done, success: train.episode_totals(
+            ret, reached, SimpleNamespace(reward=reward, done=done, metrics={"success": success})
+        )
+    )
+    ret, reached = jnp.zeros(n), jnp.zeros(n)
+    want_ret, want_reached = np.zeros(n), np.zeros(n)
+    last_only = 0
+    for t in range(steps):
+        step = [jnp.asarray(x[t], jnp.float32) for x in (reward, done, success)]
+        ret, reached, sums = totals(ret, reached, *step)
+        last_only += int(np.sum(done[t] & success[t] & (want_reached == 0)))
+        want_ret += reward[t]
+        want_reached = np.maximum(want_reached, success[t])
+        assert float(sums["episodes"]) == done[t].sum()
+        np.testing.assert_allclose(sums["return_sum"], want_ret[done[t]].sum(), atol=1e-4)
+        assert float(sums["success_sum"]) == want_reached[done[t]].sum()
+        want_ret[done[t]] = 0.0
+        want_reached[done[t]] = 0.0
+        np.testing.assert_allclose(ret, want_ret, atol=1e-4)
+        np.testing.assert_array_equal(reached, want_reached)
+    assert last_only > 0
+
+
 def test_seeds_are_independent_learners(point_run):
     state = point_run["state"]
     w = jax.tree.leaves(state.seeds.agent.actor_params)[0]

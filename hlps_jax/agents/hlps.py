@@ -1070,6 +1070,22 @@ class HLPSAgent:
             candidates=candidates,
         )
 
+    def hess_stability_weight(self, env_steps) -> jax.Array:
+        """HESS's stability weight λ for the encoder step at ``env_steps``: the first of
+        ``hess_stability`` before ``hess_stability_switch`` env steps, the second from then on."""
+        lo, hi = self.config.hess_stability
+        return jnp.where(env_steps >= self.config.hess_stability_switch, hi, lo)
+
+    def refresh_old_encoder(self, explore: ExploreState, encoder_params, env_steps, n: int):
+        """HESS's φ_old ← φ (``encoder_params``) when the ``n`` env steps from ``env_steps``
+        cross a multiple of ``hess_refresh_every``; otherwise ``explore`` unchanged."""
+        refresh = due(env_steps, n, self.config.hess_refresh_every) > 0
+        return explore.replace(
+            encoder_old=jax.tree.map(
+                lambda new, cur: jnp.where(refresh, new, cur), encoder_params, explore.encoder_old
+            )
+        )
+
     # --- learning ------------------------------------------------------------------------
     def update(
         self, state: HLPSState, buffers: HLPSBuffers, key, num_updates: int = 1, env_steps=0
@@ -1087,8 +1103,7 @@ class HLPSAgent:
         stability = 0.0
         if explore is not None:
             explore = self.count_visits(explore, buffers.low, k_extra)
-            lo, hi = cfg.hess_stability
-            stability = jnp.where(env_steps >= cfg.hess_stability_switch, hi, lo)
+            stability = self.hess_stability_weight(env_steps)
 
         # Low level and representation, num_updates times; rewards use φ as of this step.
         u, b = num_updates, self.batch_size
@@ -1180,13 +1195,8 @@ class HLPSAgent:
 
             gp, gp_opt = repeat(n_gp, math.ceil(n / cfg.gp_every), gp_step, (gp, gp_opt))
 
-        if explore is not None:  # φ_old follows φ every hess_refresh_every env steps
-            refresh = due(env_steps, n, cfg.hess_refresh_every) > 0
-            explore = explore.replace(
-                encoder_old=jax.tree.map(
-                    lambda new, cur: jnp.where(refresh, new, cur), enc, explore.encoder_old
-                )
-            )
+        if explore is not None:
+            explore = self.refresh_old_encoder(explore, enc, env_steps, n)
         if cfg.logs_drift:  # how far stored subgoals lag φ
             span = cfg.window + cfg.k - 1
             # A fold-in constant that no split index reaches (fold_in(k, 1) == split(k)[1]).
