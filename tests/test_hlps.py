@@ -151,6 +151,28 @@ def test_logged_subgoal_distance_is_taken_at_segment_ends_only(agent_rollout):
     np.testing.assert_array_equal(rec["explored_sum"], 0.0)  # HLPS never explores by count
 
 
+def test_success_rate_is_a_running_mean_of_the_ended_episodes_success(agent_rollout):
+    """HESS's exploration probability reads this rate (every method carries it): an ended
+    episode moves it 1/50 of the way to its success (reached at any step, the last one
+    included); a running episode leaves it."""
+    agent, state = agent_rollout["agent"], agent_rollout["state"]
+    wrapped = envs.VmapAutoReset(envs.PointEnv(episode_length=EPISODE, success_radius=1.0))
+    env_state = wrapped.reset(jax.random.split(jax.random.PRNGKey(0), N))
+    nxt = wrapped.step(env_state, jnp.zeros((N, 2)))
+    nxt = nxt.replace(
+        done=jnp.array([1.0, 1.0, 0.0, 0.0]),
+        metrics={**nxt.metrics, "success": jnp.array([1.0, 0.0, 1.0, 0.0])},
+    )
+    carry = agent.init_carry(state, env_state)
+    carry = carry.replace(
+        success_rate=jnp.array([0.5, 0.5, 0.2, 0.2]),
+        episode_success=jnp.array([0.0, 0.0, 0.0, 1.0]),
+    )
+    carry, _, _ = jax.jit(agent.observe)(state, carry, env_state, jnp.zeros((N, 2)), nxt)
+    np.testing.assert_allclose(carry.success_rate, [0.51, 0.49, 0.2, 0.2], rtol=1e-6)
+    np.testing.assert_array_equal(carry.episode_success, [0.0, 0.0, 1.0, 1.0])
+
+
 def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(agent_rollout):
     agent, state, low = agent_rollout["agent"], agent_rollout["state"], agent_rollout["buffers"].low
     key, b = jax.random.PRNGKey(11), 64
