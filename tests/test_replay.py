@@ -67,6 +67,33 @@ def test_insert_rejects_items_that_would_fill_part_of_a_column():
         replay.insert(state, {"t": item(0)["t"]})
 
 
+def test_insert_if_writes_exactly_the_items_whose_predicate_holds():
+    """Against a plain list of the accepted items, through a wrap-around: a refused item
+    changes nothing (data, head, size), an accepted one is an ordinary insert."""
+    insert_if = jax.jit(replay.insert_if)
+    state = replay.init(EXAMPLE, E, L)
+    rng = np.random.default_rng(0)
+    accepted = []
+    for t in range(3 * L):
+        keep = bool(rng.uniform() < 0.6)
+        before = state
+        state = insert_if(state, item(t), keep)
+        if keep:
+            accepted.append(t)
+        else:
+            assert all(
+                np.array_equal(a, b)
+                for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(state), strict=True)
+            )
+    assert len(accepted) > L  # the buffer wrapped
+    assert int(state.head) == len(accepted) % L and int(state.size) == L
+    plain = replay.init(EXAMPLE, E, L)
+    for t in accepted:
+        plain = insert(plain, item(t))
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(state), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_a_window_longer_than_the_buffer_is_refused():
     state = filled(2)
     with pytest.raises(ValueError, match=f"allowed: 1 <= window <= {L}"):
