@@ -584,7 +584,14 @@ def test_make_eval_prints_success_and_writes_a_rollout_gif(hlps_run, tmp_path, c
     rc = evaluate.main(["--run", str(hlps_run["dir"]), "--renderer", "topdown", "--out", str(out)])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "checkpoint at 800 env steps" in text and "seed 1: eval goal" in text
+    assert "checkpoint at 800 env steps" in text
+    # The restored checkpoint, evaluated with the run's key, gives the run's last evaluation.
+    for r in hlps_run["rows"][-2:]:
+        line = (
+            f"seed {r['seed']}: eval goal {r['success_eval_goal']:.2f}  random goals "
+            f"{r['success_random_goal']:.2f}  return {r['return_eval_goal']:.1f}"
+        )
+        assert line in text, (line, text)
     with Image.open(out) as gif:
         assert gif.n_frames == 51 and gif.size == (320, 320)  # start + 50 steps
     assert evaluate.main(["--run", str(tmp_path / "missing")]) == 2
