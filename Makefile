@@ -17,7 +17,7 @@ EXP    ?= ablation
 ARGS   ?=
 # XLA's persistent compilation cache for the commands that train or evaluate (not for the
 # benchmarks, which time compilation, nor the tests): a rerun of the same program skips XLA's
-# compile (CPU, antmaze HLPS: 63 s -> 23 s, make bench-compile). JAX_CACHE= turns it off.
+# compile (CPU, antmaze HLPS: 60.9 s -> 21.9 s, make bench-compile, BENCHMARKS.md). JAX_CACHE= turns it off.
 JAX_CACHE ?= $(CURDIR)/.cache/jax
 CACHE_ENV := $(if $(JAX_CACHE),JAX_COMPILATION_CACHE_DIR=$(JAX_CACHE))
 

@@ -2,7 +2,8 @@
 
 Every field of :class:`TrainConfig` (and of its nested ``env``, ``sac`` and ``td3`` configs)
 is a flag: ``--num-envs 64``, ``--env.xy-noise 0``, ``--sac.actor-lr 3e-4``,
-``--sac.hidden 256,256``. Values are applied in the order defaults → task preset → flags.
+``--sac.hidden 256,256``. Values are applied in the order defaults → agent preset → task
+preset → flags.
 
 Why argparse rather than tyro: the flags are generated from the same dataclasses (so nothing
 is listed twice), the task preset must be applied *between* the defaults and the flags, and
@@ -44,7 +45,8 @@ class EnvConfig:
     xy_noise: float = 0.1
     random_start: bool = True
     image: bool = False
-    episode_length: int = 0  # 0: the task's own (500; FourRooms 1000)
+    # 0: the task's own (Ant 500, FourRooms 1000, pointmaze and the arms 100, point 25)
+    episode_length: int = 0
     # pusher7dof only: the cylinder's density; 0: PETS' 1e-5 (docs/arm7dof.md: barely moves)
     object_density: float = 0.0
     # Ant tasks only: envs.ant.Physics.dof_padding ("auto": one inert DOF on GPUs where nv
@@ -536,7 +538,7 @@ def make_parser(prog: str = "python -m hlps_jax.train") -> argparse.ArgumentPars
         description="Train an agent on an MJX task.",
         epilog="The defaults shown are TrainConfig's own. The agent's preset and then the "
         "task's (hlps_jax.config.AGENT_PRESETS, PRESETS: e.g. batch 128 for the hierarchical "
-        "agents, the paper's steps per task) apply on top, then these flags; --show-config "
+        "agents, 5 M steps for the arms) apply on top, then these flags; --show-config "
         "prints the result.",
         allow_abbrev=False,
     )
@@ -551,8 +553,8 @@ def make_parser(prog: str = "python -m hlps_jax.train") -> argparse.ArgumentPars
 
 
 def parse_args(argv, task_names) -> tuple[TrainConfig, argparse.Namespace]:
-    """Flags → validated :class:`TrainConfig` (defaults → task preset → flags). A bad value
-    exits with status 2 and one line on stderr."""
+    """Flags → validated :class:`TrainConfig` (defaults → agent preset → task preset →
+    flags). A bad value exits with status 2 and one line on stderr."""
     parser = make_parser()
     args = parser.parse_args(argv)
     flat = {

@@ -4,8 +4,9 @@
         [--renderer auto|mujoco|topdown] [--out video.gif]
 
 It rebuilds the run's programs from ``runs/<run>/config.json``, restores the latest
-checkpoint, runs the same evaluation as training (10 + 10 deterministic episodes per seed)
-and prints the success rates; then it rolls out one eval-goal episode of one seed and writes
+checkpoint, runs the same evaluation as training (per seed, ``eval_episodes`` deterministic
+episodes on the eval goal and as many on random goals: 10 + 10 by default) and prints the
+success rates; then it rolls out one eval-goal episode of one seed and writes
 it as an animated GIF: MuJoCo's renderer for the Ant tasks when an OpenGL backend is
 available (``MUJOCO_GL=egl`` or ``osmesa``), else a top-down drawing (walls, chasms, goal,
 the path so far) for the maze and point tasks, which works everywhere (the 7-DOF arms need

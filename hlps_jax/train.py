@@ -906,8 +906,8 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
     if diff:
         raise ValueError(
             f"run {config.run_name!r} exists at {run_dir} with different {', '.join(diff)}; "
-            "allowed: the same options (any steps, time limit, devices, env.dof_padding) to "
-            "resume, or a new --run"
+            "allowed: the same options (any steps, time limit, devices, distributed, "
+            "env.dof_padding) to resume, or a new --run"
         )
 
 
