@@ -87,6 +87,16 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(getattr(item, "originalname", ""), later))
 
 
+def leaves_equal(a, b) -> bool:
+    """Whether two pytrees have the same number of leaves, each bit-identical."""
+    import jax
+
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(
+        np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True)
+    )
+
+
 @pytest.fixture
 def rng(request):
     """A NumPy generator seeded from the test's name: fresh inputs per test, reproducible."""

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import leaves_equal
 
 import envs
 from hlps_jax import objective, replay, sac, train
@@ -217,7 +218,6 @@ def test_hrac_penalty_is_the_hinged_adjacency_distance_to_the_clipped_subgoal(rn
     assert coeff > 0
     params = agent.create(jax.random.PRNGKey(0)).adjacency.params
     # Scale ψ's output layer so that about half of the distances pass the 1.1 hinge.
-    params = jax.tree.map(lambda x: x, params)
     params["params"]["Dense_1"]["kernel"] = params["params"]["Dense_1"]["kernel"] * 0.3
     obs = rng.uniform(-2.5, 2.5, (64, agent.state_size + agent.goal_dim)).astype(np.float32)
     action = rng.uniform(-2.0, 2.0, (64, 2)).astype(np.float32)
@@ -363,13 +363,6 @@ def test_hess_stability_weight_and_old_encoder_refresh_follow_their_schedules():
     assert leaves_equal(refresh(state.explore, new, jnp.int32(296), 4).encoder_old, new)
     for start in (100, 195):
         assert leaves_equal(refresh(state.explore, new, jnp.int32(start), 4).encoder_old, old)
-
-
-def leaves_equal(a, b):
-    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
-    return len(la) == len(lb) and all(
-        np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True)
-    )
 
 
 # --- every method end to end -------------------------------------------------------------

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import leaves_equal
 from scipy import stats
 
 from hlps_jax import replay
@@ -81,17 +82,13 @@ def test_insert_if_writes_exactly_the_items_whose_predicate_holds():
         if keep:
             accepted.append(t)
         else:
-            assert all(
-                np.array_equal(a, b)
-                for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(state), strict=True)
-            )
+            assert leaves_equal(before, state)
     assert len(accepted) > L  # the buffer wrapped
     assert int(state.head) == len(accepted) % L and int(state.size) == L
     plain = replay.init(EXAMPLE, E, L)
     for t in accepted:
         plain = insert(plain, item(t))
-    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(state), strict=True):
-        np.testing.assert_array_equal(a, b)
+    assert leaves_equal(plain, state)
 
 
 def test_a_window_longer_than_the_buffer_is_refused():

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import OPTIMISED
+from conftest import OPTIMISED, leaves_equal
 
 import envs
 from hlps_jax import checkpoint, train
@@ -57,12 +57,6 @@ def point_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("point") / "run"
     state, rows = fn(run_dir=run_dir, log=logs.append)
     return {"cfg": cfg, "env": env, "train": fn, "state": state, "rows": rows, "dir": run_dir}
-
-
-def leaves_equal(a, b):
-    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
-    assert len(la) == len(lb)
-    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
 
 
 def test_env_step_is_traced_once_per_program(point_run):
