@@ -7,7 +7,9 @@ refuses one whose leaf shapes or paths differ (two fields of one shape swapped b
 version would otherwise load silently into each other), and rebuilds the pytree from its
 treedef. Orbax writes each step into a temporary directory and
 renames it when complete, so a kill during a save leaves the previous checkpoint as the
-latest one.
+latest one; ``save`` then fsyncs every file and directory of the new step (and the folder
+that holds it), so a checkpoint that ``save`` returned from also survives a power loss or a
+machine shut down before the page cache reached the disk.
 """
 
 from __future__ import annotations
@@ -24,6 +26,30 @@ def _key(i: int) -> str:
 
 
 PATHS = "_leaf_paths"  # the record's key for the leaf paths (not returned by restore)
+
+
+def fsync_tree(path: str | os.PathLike) -> int:
+    """fsync every file and directory under ``path`` (itself included) and ``path``'s parent
+    directory, which records its name. Returns the number of files and directories synced."""
+    path = os.fspath(path)
+    count = 0
+
+    def sync(p: str, flags: int) -> None:
+        nonlocal count
+        fd = os.open(p, flags)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        count += 1
+
+    # Children before their directory, so each directory is synced after its entries.
+    for root, _dirs, files in os.walk(path, topdown=False):
+        for name in files:
+            sync(os.path.join(root, name), os.O_RDONLY)
+        sync(root, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    sync(os.path.dirname(os.path.abspath(path)), os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    return count
 
 
 def leaf_paths(tree) -> list[str]:
@@ -95,6 +121,10 @@ class Checkpointer:
             force=True,
         )
         self.manager.wait_until_finished()
+        # Orbax renames the finished step into place but does not fsync it.
+        step_dir = os.path.join(self.directory, str(int(step)))
+        if os.path.isdir(step_dir):
+            fsync_tree(step_dir)
 
     def restore(self, like, step: int | None = None):
         """Restore ``step`` (default: the latest) into the structure of ``like`` (arrays or

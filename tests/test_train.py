@@ -218,6 +218,29 @@ def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path)
         checkpoint.Checkpointer(tmp_path / "ckpt").restore(jax.eval_shape(lambda: state))
 
 
+def test_save_fsyncs_every_file_and_directory_of_the_step(tmp_path, monkeypatch):
+    """A returned save is durable: each file and directory of the new step, and the folder
+    that names it, went through ``os.fsync`` after orbax's rename."""
+    synced = []
+    real_fsync = os.fsync
+
+    def record(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", record)
+    ckpt = checkpoint.Checkpointer(tmp_path / "ckpt")
+    ckpt.save(3, {"a": np.arange(4.0), "b": np.ones((2, 3), np.int32)}, {"env_steps": 3})
+    step_dir = tmp_path / "ckpt" / "3"
+    expected = {str(step_dir), str(tmp_path / "ckpt")}
+    for root, dirs, files in os.walk(step_dir):
+        expected |= {os.path.join(root, n) for n in dirs + files}
+    assert len(expected) > 6  # the step holds several files (arrays, record, metadata)
+    assert expected <= set(synced)
+    # The step's own directory after its entries; the parent last.
+    assert synced[-1] == str(tmp_path / "ckpt") and synced[-2] == str(step_dir)
+
+
 def test_non_finite_loss_stops_the_run_and_keeps_the_last_checkpoint(tmp_path):
     class NaNAfter(envs.PointEnv):
         def step(self, state, action):
