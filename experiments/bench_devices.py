@@ -38,7 +38,8 @@ def measure(task: str, agent: str, n: int, batch: int, updates: int, seeds: int,
     state = programs.place(programs.init(jax.random.PRNGKey(0)))
     interval, _ = programs.compiled(state, evaluation=False)
     compile_s = time.perf_counter() - t0
-    state, _, dt = benchlib.time_interval(interval, state, steps)
+    state, _, timing = benchlib.time_interval(interval, state, steps)
+    dt = timing["median_s"]  # of three calls
     return {
         "devices": devices,
         "mesh": "x".join(map(str, mesh_shape(seeds, n, devices))),

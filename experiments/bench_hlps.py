@@ -85,21 +85,24 @@ def prepare_trainer(env, task, agent, n, batch, seeds, steps, overrides=None) ->
 
 
 def time_trainer(p: dict, steps: int) -> dict:
-    """Env steps/s (all seeds together) of a prepared interval program, after one warm-up
-    interval that fills the buffer past the warm-up."""
+    """Env steps/s (all seeds together) of a prepared interval program: the median of three
+    calls of ``steps`` training steps, after warm-up calls that fill the buffer past the
+    warm-up."""
     from hlps_jax.config import HIERARCHICAL
 
     cfg, interval, state = p["cfg"], p["interval"], p.pop("state")  # donated below
     warm = max(steps, cfg.hlps.triplet_window + 2)
     key = "low_critic_loss" if p["agent"] in HIERARCHICAL else "critic_loss"
-    state, sums, dt = benchlib.time_interval(
+    state, sums, timing = benchlib.time_interval(
         interval, state, steps, warmup_calls=-(-warm // steps), loss_key=key
     )
+    dt = timing["median_s"]
     assert np.all(sums["updates"] == steps * cfg.updates_per_step), "not all steps updated"
     return {
         "sps": steps * cfg.num_envs * cfg.seeds / dt,
         "compile_s": p["compile_s"],
         "timed_s": dt,
+        "timed_all_s": timing["all_s"],
         "updates_per_step": cfg.updates_per_step,
     }
 
@@ -185,7 +188,9 @@ def main(argv=None) -> None:
     parser.add_argument("--task", default="antpush", choices=list(envs.names()))
     parser.add_argument("--envs", default="16", help="comma list of N")
     parser.add_argument("--batch", type=int, default=128, help="low-level (and flat) batch")
-    parser.add_argument("--steps", type=int, default=20, help="timed training steps")
+    parser.add_argument(
+        "--steps", type=int, default=20, help="training steps per timed call (median of 3)"
+    )
     parser.add_argument("--seeds", type=int, default=10, help="S for the 1-vs-S seed row")
     parser.add_argument("--seeds-envs", type=int, default=16, help="N for the seed rows")
     parser.add_argument("--no-seed-rows", action="store_true")

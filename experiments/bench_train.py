@@ -3,9 +3,10 @@ against brax's own SAC trainer (``brax.training.agents.sac``) on the same env ob
 same run, at the same number of envs N, batch size, gradient updates per vectorised env step
 and network (3×256 ReLU); plus 1 vs S vmapped seeds.
 
-Both are timed on a chunk of training steps after compilation and warm-up, excluding
-evaluation: ours is one call of the compiled interval program; brax's is the ``training/sps``
-of its last training epoch (brax times each epoch around its pmapped scan).
+Both are timed on chunks of ``--steps`` training steps after compilation and warm-up,
+excluding evaluation, and report the median of ``--repeats`` chunks: ours are calls of the
+compiled interval program; brax's are the ``training/sps`` of its training epochs after the
+first (brax times each epoch around its pmapped scan, and the first includes its compile).
 
     python -m experiments.bench_train                      # CPU: N = 16, 256
     python -m experiments.bench_train --envs 16,256,2048   # GPU
@@ -19,6 +20,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from experiments import benchlib
 
@@ -45,8 +47,11 @@ def _config(task, n, batch, updates, seeds, steps, actor_against="updated"):
     )
 
 
-def measure_ours(env, task, n, batch, updates, seeds, steps, actor_against="updated") -> dict:
-    """Env steps/s (all seeds together) of the compiled interval program."""
+def measure_ours(
+    env, task, n, batch, updates, seeds, steps, actor_against="updated", repeats=3
+) -> dict:
+    """Env steps/s (all seeds together) of the compiled interval program: the median of
+    ``repeats`` calls of ``steps`` training steps."""
     from hlps_jax.train import Programs
 
     cfg = _config(task, n, batch, updates, seeds, steps, actor_against)
@@ -56,12 +61,20 @@ def measure_ours(env, task, n, batch, updates, seeds, steps, actor_against="upda
     state = programs.init(jax.random.PRNGKey(0))
     interval, _ = programs.compiled(state)
     compile_s = time.perf_counter() - t0
-    state, _, dt = benchlib.time_interval(interval, state, steps)
-    return {"sps": steps * n * seeds / dt, "compile_s": compile_s, "timed_s": dt}
+    state, _, timing = benchlib.time_interval(interval, state, steps, repeats=repeats)
+    dt = timing["median_s"]
+    return {
+        "sps": steps * n * seeds / dt,
+        "compile_s": compile_s,
+        "timed_s": dt,
+        "all_sps": [steps * n * seeds / t for t in timing["all_s"]],
+    }
 
 
-def measure_brax(env, n, batch, updates, steps, episode_length) -> dict:
-    """brax SAC's ``training/sps`` of its last epoch (same env object, N, batch, updates)."""
+def measure_brax(env, n, batch, updates, steps, episode_length, repeats=3) -> dict:
+    """brax SAC's ``training/sps``: the median of its ``repeats`` epochs after the first
+    (which includes its compile), each of ``steps`` training steps (same env object, N,
+    batch, updates)."""
     if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.10; one device suffices
         jax.device_put_replicated = lambda x, devices: jax.tree.map(
             lambda a: jax.device_put(jnp.stack([a] * len(devices)), devices[0]), x
@@ -74,7 +87,8 @@ def measure_brax(env, n, batch, updates, steps, episode_length) -> dict:
     with benchlib.device_lock():  # brax compiles inside its train(): held throughout
         sac_train.train(
             environment=env,
-            num_timesteps=3 * steps * n,  # num_evals=4 → 3 epochs of `steps` training steps
+            # num_evals = repeats + 2 → repeats + 1 epochs of `steps` training steps
+            num_timesteps=(repeats + 1) * steps * n,
             episode_length=episode_length,
             num_envs=n,
             num_eval_envs=1,
@@ -82,7 +96,7 @@ def measure_brax(env, n, batch, updates, steps, episode_length) -> dict:
             grad_updates_per_step=updates,
             min_replay_size=batch,
             max_replay_size=max(64 * n, 2 * batch, 8192),
-            num_evals=4,
+            num_evals=repeats + 2,
             learning_rate=2e-4,
             discounting=0.99,
             network_factory=functools.partial(
@@ -91,7 +105,13 @@ def measure_brax(env, n, batch, updates, steps, episode_length) -> dict:
             progress_fn=lambda step, m: metrics.append(m),
         )
     sps = [m["training/sps"] for m in metrics if "training/sps" in m]
-    return {"sps": sps[-1], "all_epochs_sps": sps, "total_s": time.perf_counter() - t0}
+    if len(sps) < 2:
+        raise RuntimeError(f"brax reported {len(sps)} training epochs, expected {repeats + 1}")
+    return {
+        "sps": float(np.median(sps[1:])),
+        "all_epochs_sps": sps,
+        "total_s": time.perf_counter() - t0,
+    }
 
 
 def main(argv=None) -> None:
@@ -102,7 +122,10 @@ def main(argv=None) -> None:
     parser.add_argument("--envs", default="16,256", help="comma list of N")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--updates", type=int, default=8, help="gradient updates per env step")
-    parser.add_argument("--steps", type=int, default=40, help="timed training steps")
+    parser.add_argument("--steps", type=int, default=40, help="training steps per timed chunk")
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="timed chunks per row (the median is reported)"
+    )
     parser.add_argument("--seeds", type=int, default=10, help="S for the 1-vs-S seed row")
     parser.add_argument("--seeds-envs", type=int, default=16, help="N for the seed rows")
     parser.add_argument("--no-brax", action="store_true")
@@ -125,8 +148,8 @@ def main(argv=None) -> None:
         ns = [int(x) for x in args.envs.split(",") if x]
     except ValueError:
         parser.error(f"--envs must be comma-separated integers, got {args.envs!r}")
-    if not ns or min(ns) < 1 or args.steps < 1 or args.seeds < 1 or args.updates < 1:
-        parser.error("--envs, --steps, --seeds and --updates must be >= 1")
+    if not ns or min(ns) < 1 or min(args.steps, args.seeds, args.updates, args.repeats) < 1:
+        parser.error("--envs, --steps, --seeds, --updates and --repeats must be >= 1")
     from hlps_jax.sac import ACTOR_AGAINST
 
     orders = [x for x in args.actor_against.split(",") if x]
@@ -140,12 +163,14 @@ def main(argv=None) -> None:
         if not args.no_brax:
             try:
                 brax = measure_brax(
-                    env, n, args.batch, args.updates, args.steps, args.episode_length
+                    env, n, args.batch, args.updates, args.steps, args.episode_length, args.repeats
                 )
             except Exception as err:  # report, keep measuring
                 brax = {"error": f"{type(err).__name__}: {err}"[:300]}
         for order in orders:
-            ours = measure_ours(env, args.task, n, args.batch, args.updates, 1, args.steps, order)
+            ours = measure_ours(
+                env, args.task, n, args.batch, args.updates, 1, args.steps, order, args.repeats
+            )
             if order == "updated":
                 single[n] = ours
             row = {
@@ -153,6 +178,7 @@ def main(argv=None) -> None:
                 "n": n,
                 "actor_against": order,
                 "ours_sps": ours["sps"],
+                "ours_chunks_sps": ours["all_sps"],
                 "ours_compile_s": ours["compile_s"],
             }
             if brax and "error" in brax:
@@ -168,8 +194,9 @@ def main(argv=None) -> None:
             _write(args, rows, partial=True)
     if not args.no_seed_rows:
         n, b, u = args.seeds_envs, args.batch, args.updates
-        one = single.get(n) or measure_ours(env, args.task, n, b, u, 1, args.steps)
-        many = measure_ours(env, args.task, n, b, u, args.seeds, args.steps)
+        r = args.repeats
+        one = single.get(n) or measure_ours(env, args.task, n, b, u, 1, args.steps, repeats=r)
+        many = measure_ours(env, args.task, n, b, u, args.seeds, args.steps, repeats=r)
         rows.append(
             {
                 "what": f"{args.seeds} seeds vs 1",
@@ -212,6 +239,7 @@ def _write(args, rows, partial: bool):
         "batch": args.batch,
         "updates_per_step": args.updates,
         "timed_steps": args.steps,
+        "repeats": args.repeats,
         "hidden": HIDDEN,
         "partial": partial,
         "rows": rows,

@@ -108,23 +108,35 @@ def time_call(compiled: Callable, *args, repeats: int = 5, compile_s: float = 0.
 
 
 def time_interval(
-    interval: Callable, state, steps: int, warmup_calls: int = 1, loss_key: str = "critic_loss"
+    interval: Callable,
+    state,
+    steps: int,
+    warmup_calls: int = 1,
+    loss_key: str = "critic_loss",
+    repeats: int = 3,
 ):
-    """``(state, sums, seconds)``: one timed call of a compiled trainer interval program
-    (``Programs.compiled``'s ``run_interval``) of ``steps`` training steps, after
-    ``warmup_calls`` calls of the same program; ``ValueError`` if ``sums[loss_key]`` came
-    back non-finite."""
+    """``(state, sums, timing)``: ``repeats`` timed calls of a compiled trainer interval
+    program (``Programs.compiled``'s ``run_interval``) of ``steps`` training steps each,
+    after ``warmup_calls`` calls of the same program. ``timing`` is ``{"median_s", "min_s",
+    "all_s"}`` (seconds per call); ``sums`` are the last call's. ``ValueError`` if any
+    call's ``sums[loss_key]`` came back non-finite."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    times, finite = [], True
     with device_lock():
         for _ in range(warmup_calls):
             state, _ = interval(state, steps)
         jax.block_until_ready(state)
-        start = time.perf_counter()
-        state, sums = interval(state, steps)
-        jax.block_until_ready(sums)
-        seconds = time.perf_counter() - start
-    if not np.all(np.isfinite(np.asarray(jax.device_get(sums[loss_key])))):
+        for _ in range(repeats):
+            start = time.perf_counter()
+            state, sums = interval(state, steps)
+            jax.block_until_ready(sums)
+            times.append(time.perf_counter() - start)
+            finite &= bool(np.all(np.isfinite(np.asarray(jax.device_get(sums[loss_key])))))
+    if not finite:
         raise ValueError(f"non-finite {loss_key} in the benchmark")
-    return state, sums, seconds
+    timing = {"median_s": float(np.median(times)), "min_s": min(times), "all_s": times}
+    return state, sums, timing
 
 
 def time_compiled(fn: Callable, *args, repeats: int = 5) -> dict:

@@ -451,3 +451,36 @@ def test_check_walls_and_check_learning_refuse_bad_input_before_any_work(capsys)
             module.main(argv)
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_time_interval_reports_the_median_of_its_timed_calls(monkeypatch):
+    """benchlib.time_interval: warm-up calls untimed, ``repeats`` timed calls, the median of
+    their seconds (not the last call's), and a non-finite loss in any timed call refused."""
+    from experiments import benchlib
+
+    clock = iter([0.0, 5.0, 10.0, 11.0, 20.0, 22.0])  # calls of 5, 1 and 2 s
+    monkeypatch.setattr(benchlib.time, "perf_counter", lambda: next(clock))
+    calls, losses = [], iter([1.0, 2.0, 3.0, 4.0])
+
+    def interval(state, steps):
+        calls.append(steps)
+        return state + 1, {"critic_loss": np.float32(next(losses))}
+
+    state, sums, timing = benchlib.time_interval(interval, 0, 7, warmup_calls=1, repeats=3)
+    assert calls == [7] * 4 and state == 4 and sums["critic_loss"] == 4.0
+    assert timing == {"median_s": 2.0, "min_s": 1.0, "all_s": [5.0, 1.0, 2.0]}
+    # One non-finite loss among the timed calls (not the last one) is enough to refuse.
+    clock = iter(range(100))
+    losses = iter([1.0, np.nan, 1.0, 1.0])
+    with pytest.raises(ValueError, match="non-finite critic_loss"):
+        benchlib.time_interval(interval, 0, 7, repeats=3)
+    with pytest.raises(ValueError, match="repeats must be >= 1, got 0"):
+        benchlib.time_interval(interval, 0, 7, repeats=0)
+
+
+def test_bench_train_refuses_zero_repeats_before_compiling(capsys):
+    from experiments import bench_train
+
+    with pytest.raises(SystemExit) as err:
+        bench_train.main(["--repeats", "0", "--no-brax"])
+    assert err.value.code == 2 and "--repeats must be >= 1" in capsys.readouterr().err
