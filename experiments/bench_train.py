@@ -7,6 +7,8 @@ Both are timed on chunks of ``--steps`` training steps after compilation and war
 excluding evaluation, and report the median of ``--repeats`` chunks: ours are calls of the
 compiled interval program; brax's are the ``training/sps`` of its training epochs after the
 first (brax times each epoch around its pmapped scan, and the first includes its compile).
+brax's evaluations are skipped (``Evaluator.run_evaluation`` returns the training metrics
+only): they are not timed, and on the GPU each was a 30 s one-env episode.
 
     python -m experiments.bench_train                      # CPU: N = 16, 256
     python -m experiments.bench_train --envs 16,256,2048   # GPU
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import functools
 import time
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -79,12 +82,23 @@ def measure_brax(env, n, batch, updates, steps, episode_length, repeats=3) -> di
         jax.device_put_replicated = lambda x, devices: jax.tree.map(
             lambda a: jax.device_put(jnp.stack([a] * len(devices)), devices[0]), x
         )
+    from brax.training import acting
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as sac_train
 
+    def skip_evaluation(self, policy_params, training_metrics, aggregate_episodes=True):
+        # brax evaluates num_evals times, a 1-env episode of `episode_length` steps each; on
+        # the GPU such a step costs ≈ 60 ms (latency-bound), 30 s an evaluation, which a row
+        # would pay five times. It is untimed either way: training/sps is the epoch's.
+        return dict(training_metrics)
+
     metrics = []
     t0 = time.perf_counter()
-    with benchlib.device_lock():  # brax compiles inside its train(): held throughout
+    # brax compiles inside its train(): the lock is held throughout.
+    with (
+        benchlib.device_lock(),
+        mock.patch.object(acting.Evaluator, "run_evaluation", skip_evaluation),
+    ):
         sac_train.train(
             environment=env,
             # num_evals = repeats + 2 → repeats + 1 epochs of `steps` training steps
