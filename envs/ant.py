@@ -160,8 +160,10 @@ def padding_dofs(nv: int, dof_padding: str, platform: str) -> int:
     envs, and at nv 16 Push's and Fall's solve took 2.4 × the plain ant's (nv 14) on the
     H100 (BENCHMARKS.md). One more DOF (nv 17) keeps them loops, as at 14: a
     deviceless H100 compile of the solve (``experiments/hlo_kinds.py``) has 30 reduction
-    and 19 loop fusions at nv 16, 11–16 and 31–33 at nv 14 and 17. XLA:CPU has no such
-    rule, so ``"auto"`` leaves CPU models as written."""
+    and 19 loop fusions at nv 16, 11–16 and 31–33 at nv 14 and 17. Measured on an H200
+    (N 4 096, one ``mjx.step``): padded Push 0.85 × the plain ant against 0.48 unpadded,
+    Fall 0.75 against 0.44. XLA:CPU has no such rule (there the padding costs 9–19 %),
+    so ``"auto"`` leaves CPU models as written."""
     if dof_padding not in DOF_PADDINGS:
         raise ValueError(f"dof_padding {dof_padding!r}: allowed {DOF_PADDINGS}")
     wanted = dof_padding == "always" or (dof_padding == "auto" and platform in GPU_PLATFORMS)
