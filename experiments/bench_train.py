@@ -8,7 +8,7 @@ excluding evaluation, and report the median of ``--repeats`` chunks: ours are ca
 compiled interval program; brax's are the ``training/sps`` of its training epochs after the
 first (brax times each epoch around its pmapped scan, and the first includes its compile).
 brax's evaluations are skipped (``Evaluator.run_evaluation`` returns the training metrics
-only): they are not timed, and on the GPU each was a 30 s one-env episode.
+only): they are not timed, and on the GPU each is a one-env 500-step episode of ≈ 20 s.
 
     python -m experiments.bench_train                      # CPU: N = 16, 256
     python -m experiments.bench_train --envs 16,256,2048   # GPU
@@ -88,8 +88,8 @@ def measure_brax(env, n, batch, updates, steps, episode_length, repeats=3) -> di
 
     def skip_evaluation(self, policy_params, training_metrics, aggregate_episodes=True):
         # brax evaluates num_evals times, a 1-env episode of `episode_length` steps each; on
-        # the GPU such a step costs ≈ 60 ms (latency-bound), 30 s an evaluation, which a row
-        # would pay five times. It is untimed either way: training/sps is the epoch's.
+        # the GPU one env steps at ≈ 25 control steps/s (latency-bound; bench-env's N 1 row),
+        # ≈ 20 s an evaluation, five a row. Untimed either way: training/sps is the epoch's.
         return dict(training_metrics)
 
     metrics = []
