@@ -13,7 +13,7 @@ import dataclasses
 
 import jax
 
-from envs.base import LINALGS, RK4_UNROLLS, check_precision
+from envs.base import LINALGS, RK4_UNROLLS, SOLVER_LOOPS, check_precision
 from envs.maze import (
     BIT_BLOCK,
     BIT_FLOOR,
@@ -76,6 +76,10 @@ class Physics:
     # loops (padding_dofs). "auto": on GPU backends only (the backend envs.make runs on),
     # "always", or "none". Every other DOF moves as without it
     dof_padding: str = "auto"
+    # The Newton solver's iteration loop (envs.base.solver_loop): "while" (MJX's), "scan"
+    # (solver_iterations steps; the same values, a trip count XLA knows: no host read of the
+    # loop's predicate per iteration on GPUs) or "auto" (the scan on GPU backends)
+    solver_loop: str = "auto"
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -93,6 +97,8 @@ class Physics:
             raise ValueError(f"linalg {self.linalg!r}: allowed {LINALGS}")
         if self.dof_padding not in DOF_PADDINGS:
             raise ValueError(f"dof_padding {self.dof_padding!r}: allowed {DOF_PADDINGS}")
+        if self.solver_loop not in SOLVER_LOOPS:
+            raise ValueError(f"solver_loop {self.solver_loop!r}: allowed {SOLVER_LOOPS}")
         for name in ("frame_skip", "solver_iterations", "ls_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

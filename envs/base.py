@@ -7,6 +7,7 @@ import functools
 import threading
 
 import jax
+import jax.numpy as jnp
 from brax.envs.base import Env
 from mujoco import mjx
 from mujoco.mjx._src import forward as _mjx_forward
@@ -29,6 +30,10 @@ def check_precision(precision: str) -> str:
 
 RK4_UNROLLS = (1, 2, 3)  # stages of MJX's RK4 loop unrolled; MJX's own choice is 3
 LINALGS = ("library", "fused")  # MJX's dense Cholesky: its library calls, or envs.linalg
+# The Newton solver's iteration loop: MJX's while_loop, a scan of opt.iterations steps, or
+# "auto" (the scan on GPU backends, the while_loop elsewhere)
+SOLVER_LOOPS = ("auto", "while", "scan")
+GPU_BACKENDS = ("gpu", "cuda", "rocm")
 
 
 class _Delegate:
@@ -43,7 +48,7 @@ class _Delegate:
 
 
 _REAL_JAX = _mjx_forward.jax
-_SETTINGS = threading.local()  # this thread's rk4 unroll and linalg, None outside a context
+_SETTINGS = threading.local()  # this thread's settings (unroll, linalg, solver_bound), or None
 
 
 def _scan(*args, **kwargs):
@@ -63,6 +68,38 @@ def _cho_solve(*args, **kwargs):
     if getattr(_SETTINGS, "linalg", None) == "fused":
         return _linalg.cho_solve(*args, **kwargs)
     return _REAL_JAX.scipy.linalg.cho_solve(*args, **kwargs)
+
+
+def _while_loop(cond_fun, body_fun, init_val):
+    """MJX's solver ``while_loop`` (its one: the Newton iterations, ``solver.solve``), or,
+    with this thread's ``solver_bound`` set to ``n``, a ``scan`` of ``n`` steps that applies
+    ``body_fun`` while ``cond_fun`` holds and keeps the value after: the same result for a
+    loop that ends within ``n`` iterations, as MJX's does within ``opt.iterations``
+    (``solver_niter >= iterations`` is one of its exit tests). Under ``vmap`` a batched
+    ``while_loop`` already runs to the slowest env with per-env selects, so the work is the
+    same; what changes is the loop's trip count, known to XLA: XLA:GPU copies an unknown
+    loop's predicate to the host after every iteration."""
+    bound = getattr(_SETTINGS, "solver_bound", None)
+    if bound is None:
+        return _REAL_JAX.lax.while_loop(cond_fun, body_fun, init_val)
+
+    def step(value, _):
+        going = cond_fun(value)
+        advanced = body_fun(value)
+        return jax.tree.map(lambda new, old: jnp.where(going, new, old), advanced, value), None
+
+    return _REAL_JAX.lax.scan(step, init_val, None, length=bound)[0]
+
+
+def resolve_solver_loop(solver_loop: str, backend: str | None = None) -> str:
+    """``"while"`` or ``"scan"`` for ``solver_loop`` on ``backend`` (default: JAX's default
+    backend); ``"auto"`` is the scan on GPU backends."""
+    if solver_loop not in SOLVER_LOOPS:
+        raise ValueError(f"solver_loop {solver_loop!r}: allowed {SOLVER_LOOPS}")
+    if solver_loop != "auto":
+        return solver_loop
+    backend = jax.default_backend() if backend is None else backend
+    return "scan" if backend in GPU_BACKENDS else "while"
 
 
 _MJX_UPDATE_GRADIENT = _mjx_solver._update_gradient
@@ -100,7 +137,9 @@ _SCIPY = _Delegate(
 _PROXIES = {
     _mjx_forward: _Delegate(_REAL_JAX, lax=_Delegate(_REAL_JAX.lax, scan=_scan), scipy=_SCIPY),
     _mjx_smooth: _Delegate(_REAL_JAX, scipy=_SCIPY),
-    _mjx_solver: _Delegate(_REAL_JAX, scipy=_SCIPY),
+    _mjx_solver: _Delegate(
+        _REAL_JAX, scipy=_SCIPY, lax=_Delegate(_REAL_JAX.lax, while_loop=_while_loop)
+    ),
 }
 _LOCK = threading.Lock()
 _DEPTH = [0]  # contexts open in any thread; the stand-ins are installed while > 0
@@ -108,7 +147,8 @@ _DEPTH = [0]  # contexts open in any thread; the stand-ins are installed while >
 
 @contextlib.contextmanager
 def _mjx_settings(**values):
-    """Trace MJX with this thread's ``values`` (``unroll``, ``linalg``) in effect: while any
+    """Trace MJX with this thread's ``values`` (``unroll``, ``linalg``, ``solver_bound``) in
+    effect: while any
     thread has a context open, MJX's modules see the stand-ins, which apply the calling
     thread's values (threads outside a context get MJX's own behaviour); re-entrant."""
     previous = {k: getattr(_SETTINGS, k, None) for k in values}
@@ -164,14 +204,31 @@ def mjx_linalg(linalg: str):
     return _mjx_settings(linalg=linalg)
 
 
+def solver_loop(loop: str, iterations: int):
+    """Trace MJX's Newton solver with its iteration loop as ``loop``: ``"while"`` (MJX's
+    ``lax.while_loop``) or ``"scan"`` (a ``scan`` of ``iterations`` steps, the model's
+    ``opt.iterations``; :func:`_while_loop`): the same values (tested), a trip count XLA
+    knows. Thread-safe like :func:`rk4_unroll`."""
+    if loop not in ("while", "scan"):
+        raise ValueError(f"solver_loop {loop!r}: allowed ('while', 'scan') after 'auto'")
+    return _mjx_settings(solver_bound=int(iterations) if loop == "scan" else None)
+
+
 def physics_frames(
-    mjx_model, data, frames: int, precision: str, unroll: int = 1, linalg: str = "library"
+    mjx_model,
+    data,
+    frames: int,
+    precision: str,
+    unroll: int = 1,
+    linalg: str = "library",
+    loop: str = "auto",
 ):
     """``frames`` MJX steps of ``data`` with every matmul traced at ``precision``
     (``jax.default_matmul_precision``), whatever the program's global default: the physics
     stays exact on accelerators (TF32 is XLA:GPU's default for float32) while the networks
     around it may run at the default. ``unroll``: :func:`rk4_unroll` (RK4 models only);
-    ``linalg``: :func:`mjx_linalg`.
+    ``linalg``: :func:`mjx_linalg`; ``loop``: :func:`solver_loop` (``"auto"``:
+    :func:`resolve_solver_loop` on JAX's default backend).
 
     Traced once per process: the frames are a nested ``jax.jit(..., inline=True)`` of
     ``(mjx_model, data)`` per setting (:func:`_physics_program`), so JAX keeps their jaxpr
@@ -183,15 +240,21 @@ def physics_frames(
     same optimised HLO to a few instructions; with a plain nested jit XLA got 10 % more
     instructions on the CPU and 2–3 % more fusions on an H100) and its values are
     bit-identical (tested)."""
-    return _physics_program(int(frames), precision, int(unroll), linalg)(mjx_model, data)
+    loop = resolve_solver_loop(loop)
+    return _physics_program(int(frames), precision, int(unroll), linalg, loop)(mjx_model, data)
 
 
 @functools.cache
-def _physics_program(frames: int, precision: str, unroll: int, linalg: str):
+def _physics_program(frames: int, precision: str, unroll: int, linalg: str, loop: str):
     """The jitted ``(mjx_model, data) -> data`` of :func:`physics_frames`, one per setting."""
 
     def run(mjx_model, data):
-        with jax.default_matmul_precision(precision), rk4_unroll(unroll), mjx_linalg(linalg):
+        with (
+            jax.default_matmul_precision(precision),
+            rk4_unroll(unroll),
+            mjx_linalg(linalg),
+            solver_loop(loop, mjx_model.opt.iterations),
+        ):
             return jax.lax.fori_loop(0, frames, lambda _, d: mjx.step(mjx_model, d), data)
 
     return jax.jit(run, inline=True)

@@ -225,6 +225,7 @@ class AntMazeEnv(MjxGoalEnv):
             self.physics.matmul_precision,
             self.physics.rk4_unroll,
             self.physics.linalg,
+            self.physics.solver_loop,
         )
         rng, k_noise = jax.random.split(state.info["rng"])
         if self.xy_noise > 0:

@@ -32,6 +32,9 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 - ``padded``, ``unpadded`` (a physics option): ``dof_padding="always"`` / ``"none"``,
   Push's and Fall's nv 16 with and without the inert 17th DOF that ``"auto"`` appends on
   GPUs (``envs.ant.padding_dofs``); one of them is ``full``.
+- ``while_loop``, ``scan_loop`` (a physics option): ``solver_loop="while"`` / ``"scan"``,
+  MJX's Newton iterations as its ``while_loop`` or as a scan of ``solver_iterations`` steps
+  (``envs.base.solver_loop``; ``"auto"``, in ``full``, is the scan on GPUs).
 - ``no_ant_walls``: the ant's spheres (torso, foot tips) stop touching the wall boxes
   (sphere–box pairs; the border planes, the block and the floor stay).
 - ``pairs<K>`` (a physics option, not a diagnostic): MJX's broad phase keeps the ``K``
@@ -56,7 +59,7 @@ import mujoco
 from mujoco import mjx
 
 import envs
-from envs.base import mjx_linalg
+from envs.base import mjx_linalg, resolve_solver_loop, solver_loop
 from envs.maze import BIT_FLOOR, BIT_WALL
 from experiments import benchlib
 
@@ -74,8 +77,11 @@ VARIANTS = (
     "nested_slides",
     "padded",
     "unpadded",
+    "while_loop",
+    "scan_loop",
 )
 PADDINGS = {"padded": "always", "unpadded": "none"}  # envs.ant.padding_dofs
+SOLVER_LOOP_VARIANTS = {"while_loop": "while", "scan_loop": "scan"}  # envs.base.solver_loop
 OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
 BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split them off
 BIT_BLOCK_WALL = 64  # a fresh bit: wall boxes that only the block touches (no_ant_walls)
@@ -98,6 +104,8 @@ def variant_options(variant: str) -> dict:
         return {"linalg": "fused"}
     if variant in PADDINGS:
         return {"dof_padding": PADDINGS[variant]}
+    if variant in SOLVER_LOOP_VARIANTS:
+        return {"solver_loop": SOLVER_LOOP_VARIANTS[variant]}
     if variant in VARIANTS:
         return {}
     raise ValueError(
@@ -212,7 +220,9 @@ def variant_program(task: str, variant: str, n: int):
     def chain(d):
         return jax.lax.scan(lambda d, _: (step(d), None), d, None, length=REPS)[0]
 
-    with mjx_linalg(env.physics.linalg):  # traced here: mjx.step directly, no physics_frames
+    # traced here: mjx.step directly, no physics_frames, so its settings are applied here
+    loop = resolve_solver_loop(env.physics.solver_loop)
+    with mjx_linalg(env.physics.linalg), solver_loop(loop, model.opt.iterations):
         compiled, compile_s = benchlib.compile_fn(chain, data)
     return compiled, compile_s, data
 

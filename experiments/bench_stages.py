@@ -40,7 +40,7 @@ from mujoco.mjx._src import collision_driver, constraint, forward, passive, smoo
 
 import envs
 from envs import linalg as envs_linalg
-from envs.base import mjx_linalg
+from envs.base import mjx_linalg, resolve_solver_loop, solver_loop
 from experiments import benchlib
 from experiments.bench_contacts import variant_options, variant_setup
 
@@ -89,7 +89,9 @@ def library_calls(compiled) -> dict[str, int]:
 
 def stage_program(model, data, linalg: str, stage: str):
     fn = STAGES[stage]
-    with mjx_linalg(linalg):  # variant fused_linalg: envs.linalg's Cholesky in MJX
+    # variant fused_linalg: envs.linalg's Cholesky in MJX; the solver loop as the envs run it
+    loop = resolve_solver_loop("auto")
+    with mjx_linalg(linalg), solver_loop(loop, model.opt.iterations):
         compiled, compile_s = benchlib.compile_fn(jax.vmap(lambda d: fn(model, d)), data)
     return compiled, compile_s, library_calls(compiled)
 

@@ -63,11 +63,14 @@ def program(spec: str, kind: str, envs_n: int, sharding):
     """``(hlo_text, nv)``: ``kind`` ("solve": ``solver.solve`` on the output of
     ``mjx.forward``; "step": the env's control step) vmapped over ``envs_n`` envs of the
     model ``spec`` (``task[:variant]``, variants of :mod:`experiments.bench_contacts`),
-    compiled for the H100 at the highest matmul precision, as the physics runs."""
+    compiled for the H100 at the highest matmul precision, as the physics runs. "solve"
+    takes the Newton loop the GPU runs (``solver_loop="auto"`` resolved for CUDA: the scan);
+    "step" resolves it on this host's backend (the CPU's while_loop) unless the variant
+    names one (``task:scan_loop``)."""
     import jax
     from mujoco.mjx._src import forward, solver
 
-    from envs.base import mjx_linalg
+    from envs.base import mjx_linalg, resolve_solver_loop, solver_loop
     from experiments.bench_contacts import variant_setup
     from experiments.bench_stages import parse_model
 
@@ -77,7 +80,12 @@ def program(spec: str, kind: str, envs_n: int, sharding):
     def spec_of(x):
         return jax.ShapeDtypeStruct((envs_n, *x.shape[1:]), x.dtype, sharding=sharding)
 
-    with jax.default_matmul_precision("highest"), mjx_linalg(env.physics.linalg):
+    loop = resolve_solver_loop(env.physics.solver_loop, "cuda")
+    with (
+        jax.default_matmul_precision("highest"),
+        mjx_linalg(env.physics.linalg),
+        solver_loop(loop if kind == "solve" else "while", model.opt.iterations),
+    ):
         if kind == "solve":
             forwarded = jax.eval_shape(jax.vmap(lambda d: forward.forward(model, d)), data)
             fn, args = jax.vmap(lambda d: solver.solve(model, d)), (forwarded,)

@@ -349,6 +349,56 @@ def test_rk4_unroll_changes_the_program_not_the_values():
         envs.make("antmaze", rk4_unroll=4)
 
 
+# A tilted box on the floor: its Newton solves end after 1, 2, 3 or 4 (opt.iterations)
+# iterations (11, 44, 21 and 14 of the 90 below under MJX's while_loop)
+BOX_ON_FLOOR = """
+<mujoco><option timestep="0.01" iterations="4"/><worldbody><geom type="plane" size="5 5 .1"/>
+  <body pos="0 0 .12" euler="5 8 0"><freejoint/><geom type="box" size=".1 .1 .1"/></body>
+</worldbody></mujoco>
+"""
+
+
+def test_solver_loop_scan_gives_mjx_while_loop_values_with_no_while_loop():
+    """envs.base.solver_loop: MJX's Newton iterations traced as a scan of opt.iterations
+    steps give the states of MJX's while_loop, bit for bit, under vmap (three boxes on the
+    floor with different spins, whose solves end after 1 to 4 iterations);
+    the scan's program has no ``while`` left (XLA knows every trip count), MJX's has;
+    "auto" is the scan on GPU backends only; bad values name the allowed ones."""
+    from mujoco.mjx._src import solver as mjx_solver
+
+    from envs import base
+
+    model = mjx.put_model(mujoco.MjModel.from_xml_string(BOX_ON_FLOOR))  # Euler: one solve
+    one = mjx.make_data(model)
+    spins = [[0, 0, 0, 0, 0, 0], [1, 0, -1, 3, -1, 2], [0, 0.5, 0, 0.5, 4, 0]]
+    many = jax.vmap(lambda w: one.replace(qvel=w))(jnp.array(spins, jnp.float32))
+    runs, programs = {}, {}
+    for loop in ("while", "scan"):
+        frames = jax.vmap(
+            lambda d, lp=loop: base.physics_frames(model, d, 30, "highest", 1, "library", lp)
+        )
+        programs[loop] = str(jax.jit(frames).trace(many).jaxpr)
+        runs[loop] = jax.jit(frames)(many)
+    for a, b in zip(jax.tree.leaves(runs["while"]), jax.tree.leaves(runs["scan"]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.asarray(runs["scan"].qpos[:, 2]) < 0.2)  # the boxes stay on the floor
+    assert "while[" in programs["while"] and "while[" not in programs["scan"]
+    assert mjx_solver.jax is jax  # MJX's module as it was
+    # The stand-in itself: it stops applying the body once the condition fails (MJX's
+    # converged solves happen to be fixed points of one more iteration, so the states above
+    # alone would not show it), alone and per env under vmap.
+    count_to = lambda limit: base._while_loop(lambda v: v < limit, lambda v: v + 1, 0)  # noqa: E731
+    with base.solver_loop("scan", 5):
+        assert int(count_to(3)) == 3 and int(count_to(9)) == 5  # the bound caps it
+        np.testing.assert_array_equal(jax.vmap(count_to)(jnp.array([0, 2, 7])), [0, 2, 5])
+    assert int(count_to(9)) == 9  # outside the context: MJX's own while_loop
+    assert base.resolve_solver_loop("auto", "cuda") == "scan"
+    assert base.resolve_solver_loop("auto", "cpu") == "while"
+    assert base.resolve_solver_loop("while", "cuda") == "while"
+    with pytest.raises(ValueError, match=r"solver_loop 'fori': allowed \('auto', 'while'"):
+        envs.make("antmaze", solver_loop="fori")
+
+
 EULER_TOY = """
 <mujoco><option timestep="0.01"/><worldbody>
   <body pos="0 0 1"><joint type="hinge" axis="0 1 0"/>
