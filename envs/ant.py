@@ -13,7 +13,7 @@ import dataclasses
 
 import jax
 
-from envs.base import LINALGS, RK4_UNROLLS, SOLVER_LOOPS, check_precision
+from envs.base import GPU_PLATFORMS, LINALGS, RK4_UNROLLS, SOLVER_LOOPS, check_precision
 from envs.maze import (
     BIT_BLOCK,
     BIT_FLOOR,
@@ -39,7 +39,6 @@ LEGS = (
 WALL_CONTACTS = ("torso", "torso_feet", "all")
 ANT_NV = 14  # the free joint's 6 DOFs and 8 hinges; each block adds one per slide axis
 DOF_PADDINGS = ("auto", "always", "none")
-GPU_PLATFORMS = ("gpu", "cuda", "rocm")
 GPU_WARP = 32
 INTEGRATORS = {"rk4": "RK4", "euler": "Euler", "implicitfast": "implicitfast"}
 

@@ -33,7 +33,7 @@ LINALGS = ("library", "fused")  # MJX's dense Cholesky: its library calls, or en
 # The Newton solver's iteration loop: MJX's while_loop, a scan of opt.iterations steps, or
 # "auto" (the scan on GPU backends, the while_loop elsewhere)
 SOLVER_LOOPS = ("auto", "while", "scan")
-GPU_BACKENDS = ("gpu", "cuda", "rocm")
+GPU_PLATFORMS = ("gpu", "cuda", "rocm")  # JAX backend names of GPUs
 
 
 class _Delegate:
@@ -99,7 +99,7 @@ def resolve_solver_loop(solver_loop: str, backend: str | None = None) -> str:
     if solver_loop != "auto":
         return solver_loop
     backend = jax.default_backend() if backend is None else backend
-    return "scan" if backend in GPU_BACKENDS else "while"
+    return "scan" if backend in GPU_PLATFORMS else "while"
 
 
 _MJX_UPDATE_GRADIENT = _mjx_solver._update_gradient

@@ -84,7 +84,7 @@ def program(spec: str, kind: str, envs_n: int, sharding):
     with (
         jax.default_matmul_precision("highest"),
         mjx_linalg(env.physics.linalg),
-        solver_loop(loop if kind == "solve" else "while", model.opt.iterations),
+        solver_loop(loop, model.opt.iterations),  # "step": physics_frames sets its own
     ):
         if kind == "solve":
             forwarded = jax.eval_shape(jax.vmap(lambda d: forward.forward(model, d)), data)

@@ -28,28 +28,23 @@ def _key(i: int) -> str:
 PATHS = "_leaf_paths"  # the record's key for the leaf paths (not returned by restore)
 
 
-def fsync_tree(path: str | os.PathLike) -> int:
-    """fsync every file and directory under ``path`` (itself included) and ``path``'s parent
-    directory, which records its name. Returns the number of files and directories synced."""
-    path = os.fspath(path)
-    count = 0
+def fsync_tree(path: str | os.PathLike) -> None:
+    """fsync every file and directory under ``path`` (itself included), then ``path``'s
+    parent directory, which records its name."""
 
-    def sync(p: str, flags: int) -> None:
-        nonlocal count
-        fd = os.open(p, flags)
+    def sync(p: str, directory: bool = False) -> None:
+        fd = os.open(p, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if directory else 0))
         try:
             os.fsync(fd)
         finally:
             os.close(fd)
-        count += 1
 
     # Children before their directory, so each directory is synced after its entries.
     for root, _dirs, files in os.walk(path, topdown=False):
         for name in files:
-            sync(os.path.join(root, name), os.O_RDONLY)
-        sync(root, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    sync(os.path.dirname(os.path.abspath(path)), os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    return count
+            sync(os.path.join(root, name))
+        sync(root, directory=True)
+    sync(os.path.dirname(os.path.abspath(path)), directory=True)
 
 
 def leaf_paths(tree) -> list[str]:
