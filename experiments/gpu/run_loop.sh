@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # GPU command for the solver loop (#5: the env's latency at small N): bench-env on TASK at
 # N 1 and 256 with MJX's Newton while_loop (solver_loop=while) and with its scan of
-# solver_iterations steps (scan, what "auto" picks on GPUs), the plain ant in each run; then,
-# if HLPS=1 (default), bench-hlps on TASK at N 256 with the default ("auto"), to see what
-# the loop does to HLPS's × ceiling. Highest matmul precision (physics). Each program has its own
-# timeout, cut to what is left of BUDGET (common.sh), so partial results survive.
-#   bash experiments/gpu/run_loop.sh                       (timeout_s 560)
-#   TASK=antmaze ENVS=1,64,1024 HLPS=0 bash experiments/gpu/run_loop.sh
+# solver_iterations steps (scan, what "auto" picks on GPUs), the plain ant in each run;
+# highest matmul precision (physics). Each program has its own timeout, cut to what is left
+# of BUDGET (common.sh), so partial results survive. HLPS with the default loop is
+# run_rows.sh's row hlps-n256.
+#   bash experiments/gpu/run_loop.sh                       (timeout_s 300)
+#   TASK=antmaze ENVS=1,64,1024 bash experiments/gpu/run_loop.sh
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 TASK=${TASK:-antpush}; ENVS=${ENVS:-1,256}; LOOP_TIMEOUT=${LOOP_TIMEOUT:-130}
@@ -18,9 +18,3 @@ for loop in while scan; do
     > "$OUT/loop-$loop.log" 2>&1
   echo "loop-$loop rc=$? (${SECONDS}s)"; grep -v -i "warp\|deprecat" "$OUT/loop-$loop.log" | tail -6
 done
-if [ "${HLPS:-1}" = 1 ]; then
-  t=$(left 250)
-  timeout "$t" python3 -m experiments.bench_hlps --task "$TASK" --envs 256 --no-seed-rows \
-    --out "$OUT" --tag hlps-n256-auto 2>&1 | grep -v -i "warp\|deprecat\|device_put" > "$OUT/hlps-n256.log"
-  echo "hlps-n256 rc=${PIPESTATUS[0]} (${SECONDS}s)"; tail -8 "$OUT/hlps-n256.log"
-fi
