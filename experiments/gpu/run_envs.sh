@@ -23,4 +23,7 @@ for task in ${TASKS-antmaze antpush antfall}; do
   bench "$task-n4096" "$STEP_TIMEOUT" --tasks "$task" --envs 4096
 done
 # SMALL: the N 1, 64, 1024 rows (one process, compiled side by side); SMALL= skips them.
-[ -z "${SMALL-antmaze}" ] || bench "${SMALL-antmaze}-small" 120 --tasks "${SMALL-antmaze}" --envs 1,64,1024
+# The tag is SMALL with its commas as dashes (a file name with a comma does not come back
+# from $OUT); SMALL_TIMEOUT caps the process (default 120 s: one task's three programs).
+[ -z "${SMALL-antmaze}" ] || bench "$(tr , - <<< "${SMALL-antmaze}")-small" \
+  "${SMALL_TIMEOUT:-120}" --tasks "${SMALL-antmaze}" --envs 1,64,1024

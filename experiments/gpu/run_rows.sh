@@ -13,6 +13,7 @@ export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 T=${ROW_TIMEOUT:-540}
 R=$OUT/rows; mkdir -p "$R"
 declare -A ARGS=(
+  [train-n16]="bench_train --envs 16 --no-seed-rows --actor-against updated"
   [train-n256]="bench_train --envs 256 --no-seed-rows --actor-against updated"
   [train-n256-ours]="bench_train --envs 256 --no-seed-rows --no-brax"
   [train-n2048]="bench_train --envs 2048 --no-seed-rows --actor-against updated"
