@@ -1,7 +1,8 @@
 """make bench-hlps: HLPS env steps/s *with learning* against the flat SAC of the same trainer
 (same task, N envs, low-level batch and update ratio), and against the update-rate ceiling —
 a bare loop of back-to-back SAC updates of the same network and batch sizes, measured in the
-same run; plus 1 vs S vmapped seeds.
+same run; plus 1 vs S vmapped seeds, with the ceiling of S vmapped agents (each update a
+``vmap`` of ``sac.update`` over S, the S × N env steps alone) in the same run.
 
 At the paper's ratios every env step costs one low-level SAC update and one encoder step (plus
 1/k high-level and 1/m GP steps), so a training step of N envs runs ``round(utd·N)``
@@ -112,28 +113,47 @@ def measure_trainer(env, task, agent, n, batch, seeds, steps, overrides=None) ->
     return time_trainer(prepare_trainer(env, task, agent, n, batch, seeds, steps, overrides), steps)
 
 
-def prepare_ceiling(obs_size, action_size, batch, updates) -> dict:
-    """Back-to-back SAC updates (3×256, batch ``batch``) on a fixed batch, compiled."""
+def prepare_ceiling(obs_size, action_size, batch, updates, seeds=1, hidden=HIDDEN) -> dict:
+    """Back-to-back SAC updates (``hidden`` networks, batch ``batch``) on a fixed batch,
+    compiled. With ``seeds`` > 1, each update is ``vmap(sac.update)`` over that many
+    independent agents, each with its own batch, as the trainer's seed vmap runs them: the
+    ceiling of a run of S vmapped seeds. ``losses`` of a call: ``[updates]`` or
+    ``[updates, seeds]``."""
     import jax.numpy as jnp
 
     from hlps_jax import sac
     from hlps_jax.types import Transition
 
-    cfg = sac.SACConfig(hidden=HIDDEN)
+    cfg = sac.SACConfig(hidden=hidden)
     ones = jnp.ones(action_size)
-    state = sac.create(jax.random.PRNGKey(0), cfg, obs_size, -ones, ones)
-    k = jax.random.split(jax.random.PRNGKey(1), 3)
-    data = Transition(
-        obs=jax.random.normal(k[0], (batch, obs_size)),
-        action=jax.random.uniform(k[1], (batch, action_size), minval=-1),
-        reward=jax.random.normal(k[2], (batch,)),
-        next_obs=jax.random.normal(k[0], (batch, obs_size)),
-        discount=jnp.ones(batch),
-    )
+
+    def agent(key):
+        return sac.create(key, cfg, obs_size, -ones, ones)
+
+    def fixed_batch(key):
+        k = jax.random.split(key, 3)
+        return Transition(
+            obs=jax.random.normal(k[0], (batch, obs_size)),
+            action=jax.random.uniform(k[1], (batch, action_size), minval=-1),
+            reward=jax.random.normal(k[2], (batch,)),
+            next_obs=jax.random.normal(k[0], (batch, obs_size)),
+            discount=jnp.ones(batch),
+        )
+
+    if seeds == 1:
+        state, data, update = (
+            agent(jax.random.PRNGKey(0)),
+            fixed_batch(jax.random.PRNGKey(1)),
+            sac.update,
+        )
+    else:
+        state = jax.vmap(agent)(jax.random.split(jax.random.PRNGKey(0), seeds))
+        data = jax.vmap(fixed_batch)(jax.random.split(jax.random.PRNGKey(1), seeds))
+        update = jax.vmap(sac.update)
 
     def loop(state, key):
         def body(s, k):
-            s, m = sac.update(s, data, k)
+            s, m = update(s, data, k if seeds == 1 else jax.random.split(k, seeds))
             return s, m["critic_loss"]
 
         return jax.lax.scan(body, state, jax.random.split(key, updates))
@@ -178,6 +198,25 @@ def time_env(p: dict) -> dict:
     """Env steps/s of a prepared :func:`prepare_env` program."""
     timing = benchlib.time_call(p["compiled"], *p["args"], repeats=3)
     return {"sps": p["env_steps"] / timing["median_s"]}
+
+
+def ceiling_fields(ready: dict, env_steps_per_update: float, hlps_sps: float) -> dict:
+    """A row's ceiling columns from the prepared ``ready["ceiling"]`` and ``ready["env"]``:
+    the ceiling in env steps/s (the bare update rate × the env steps each update serves,
+    N / U per seed, × S for S vmapped seeds), HLPS's fraction of it, the env steps alone,
+    and the ceiling with them paid in sequence, as one training step pays them."""
+    ceiling = time_ceiling(ready["ceiling"])
+    ceiling_sps = ceiling["updates_per_s"] * env_steps_per_update
+    env_sps = time_env(ready["env"])["sps"]
+    with_env = 1.0 / (1.0 / ceiling_sps + 1.0 / env_sps)
+    return {
+        "ceiling_sps": ceiling_sps,
+        "of_ceiling": hlps_sps / ceiling_sps,
+        "sac_update_ms": 1e3 / ceiling["updates_per_s"],
+        "env_sps": env_sps,
+        "ceiling_with_env_sps": with_env,
+        "of_ceiling_with_env": hlps_sps / with_env,
+    }
 
 
 def main(argv=None) -> None:
@@ -261,10 +300,10 @@ def main(argv=None) -> None:
     benchlib.no_compilation_cache()  # only once every argument is known to be good
 
     env = envs.make(args.task)
+    low_obs = env.observation_size - env.goal_dim + 2  # [s, g]: the low level's input
     rows, single = [], {}
     for n in [] if args.only_seed_rows else ns:
         u = _config(args.task, "hlps", n, args.batch, 1, args.steps).updates_per_step
-        low_obs = env.observation_size - env.goal_dim + 2
         trainer = functools.partial(prepare_trainer, env, args.task, n=n, batch=args.batch)
         jobs = {
             "hlps": functools.partial(trainer, "hlps", seeds=1, steps=args.steps),
@@ -281,23 +320,13 @@ def main(argv=None) -> None:
         )
         row_compile_s = time.perf_counter() - t0
         hlps = single[n] = time_trainer(ready["hlps"], args.steps)
-        ceiling = time_ceiling(ready["ceiling"])
-        ceiling_sps = ceiling["updates_per_s"] * n / u
-        env_sps = time_env(ready["env"])["sps"]
-        # The same ceiling when the env steps are paid too (sequentially, as in one step).
-        with_env = 1.0 / (1.0 / ceiling_sps + 1.0 / env_sps)
         row = {
             "what": "1 seed",
             "n": n,
             "hlps_sps": hlps["sps"],
             "hlps_compile_s": hlps["compile_s"],
             "row_compile_s": row_compile_s,
-            "ceiling_sps": ceiling_sps,
-            "of_ceiling": hlps["sps"] / ceiling_sps,
-            "sac_update_ms": 1e3 / ceiling["updates_per_s"],
-            "env_sps": env_sps,
-            "ceiling_with_env_sps": with_env,
-            "of_ceiling_with_env": hlps["sps"] / with_env,
+            **ceiling_fields(ready, n / u, hlps["sps"]),
         }
         if not args.no_flat:
             flat = time_trainer(ready["flat"], args.steps)
@@ -330,7 +359,21 @@ def main(argv=None) -> None:
         trainer = functools.partial(
             prepare_trainer, env, args.task, "hlps", n, args.batch, steps=args.steps
         )
-        jobs = {"many": functools.partial(trainer, seeds=args.seeds)}
+        u = _config(args.task, "hlps", n, args.batch, 1, args.steps).updates_per_step
+        jobs = {
+            "many": functools.partial(trainer, seeds=args.seeds),
+            # the ceiling of S vmapped seeds: u updates per training step, each vmapped over
+            # S agents, and the S × N env steps alone
+            "ceiling": functools.partial(
+                prepare_ceiling,
+                low_obs,
+                env.action_size,
+                args.batch,
+                u * args.steps,
+                seeds=args.seeds,
+            ),
+            "env": functools.partial(prepare_env, env, args.seeds * n, args.steps),
+        }
         if n not in single:
             jobs["one"] = functools.partial(trainer, seeds=1)
         ready = benchlib.compile_all(
@@ -346,6 +389,7 @@ def main(argv=None) -> None:
                 "hlps_compile_s": many["compile_s"],
                 "one_seed_sps": one["sps"],
                 "seed_ratio": many["sps"] / one["sps"],
+                **ceiling_fields(ready, args.seeds * n / u, many["sps"]),
             }
         )
         print(rows[-1], flush=True)

@@ -130,6 +130,24 @@ def test_bench_hlps_rejects_bad_rows_before_timing_any(capsys, tmp_path):
     assert jax.config.jax_enable_compilation_cache  # the run's shared cache is still on
 
 
+def test_bench_hlps_vmapped_ceiling_runs_independent_agents():
+    """The S-seed ceiling of bench-hlps's seed row: every update is vmap(sac.update) over S
+    agents with their own batches (drawn from different keys), so one call returns
+    [updates, S] finite critic losses that differ between seeds, and the state carries a
+    leading seed axis."""
+    import jax
+
+    from experiments import bench_hlps
+
+    p = bench_hlps.prepare_ceiling(5, 2, 8, updates=3, seeds=2, hidden=(8,))
+    _, losses = p["compiled"](*p["args"])
+    losses = np.asarray(losses)
+    assert losses.shape == (3, 2) and np.isfinite(losses).all()
+    assert not np.allclose(losses[:, 0], losses[:, 1])
+    assert jax.tree.leaves(p["args"][0])[0].shape[0] == 2
+    assert bench_hlps.time_ceiling(p)["updates_per_s"] > 0
+
+
 def synthetic_rows(experiment="table3", tasks=("antmaze", "antpush"), seeds=3, points=5):
     rng = np.random.default_rng(0)
     rows = []
