@@ -1,5 +1,6 @@
 """hlps_jax.control.branch and the auto-reset's accelerator path: the select form gives the
-same values as the conditional (forced here on the CPU by faking the backend)."""
+same values as the conditional (forced here on the CPU by faking the backend); and
+data_dependent_control_flow, which finds a lowered program's host reads."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 import envs
-from hlps_jax.control import branch
+from hlps_jax.control import branch, data_dependent_control_flow
 
 
 def _both(pred):
@@ -52,3 +53,33 @@ def test_auto_reset_select_path_equals_the_conditional_path(monkeypatch):
         np.testing.assert_array_equal(a, b)
     goals = as_cond[1]
     assert not np.allclose(goals[0], goals[3])  # episodes of 3 steps: goals resampled
+
+
+def test_data_dependent_control_flow_finds_the_loops_and_branches_decided_on_data():
+    """Static: a scan, a fori_loop with constant bounds, jnp.diagonal's constant case pair.
+    Dynamic (each a host read on XLA:GPU): a fori_loop with a traced bound, a while_loop
+    that also tests a value (MJX's solver), a cond on a traced predicate."""
+
+    def lowered(f, *args):
+        return jax.jit(f).lower(*args).as_text()
+
+    x = jnp.arange(3.0)
+    static = {
+        "scan": lowered(lambda x: jax.lax.scan(lambda c, _: (2 * c, None), x, None, 4)[0], x),
+        "fori": lowered(lambda x: jax.lax.fori_loop(0, 4, lambda i, c: c + i, x), x),
+        "diagonal": lowered(jnp.diagonal, jnp.eye(3)),
+    }
+    for name, text in static.items():
+        assert data_dependent_control_flow(text) == [], name
+    traced_bound = lowered(lambda n, x: jax.lax.fori_loop(0, n, lambda i, c: c + i, x), 3, x)
+    converging = lowered(
+        lambda x: jax.lax.while_loop(
+            lambda c: (c[0] < 5) & (jnp.sum(c[1]) > 0.1), lambda c: (c[0] + 1, c[1] / 2), (0, x)
+        )[1],
+        x,
+    )
+    on_data = lowered(lambda p, x: jax.lax.cond(p, lambda v: 2 * v, lambda v: v, x), True, x)
+    found = [data_dependent_control_flow(t) for t in (traced_bound, converging, on_data)]
+    assert [len(f) for f in found] == [1, 1, 1], found
+    assert found[0][0].startswith("while:") and found[1][0].startswith("while:")
+    assert found[2][0].startswith("case:")

@@ -387,6 +387,64 @@ def test_seed_vmap_keeps_the_auto_reset_a_real_conditional():
     assert one == two == 3, (one, two)
 
 
+# Traces the trainer's programs on the accelerator code paths (the backend faked as "gpu"
+# before anything is built, in a process of its own so that no trace cached under the fake
+# reaches the suite's CPU programs) and lowers them, without compiling.
+GPU_PATHS_SCRIPT = r"""
+import json
+import jax
+jax.default_backend = lambda: "gpu"
+import jax.numpy as jnp
+from hlps_jax.config import preset, with_overrides
+from hlps_jax.control import data_dependent_control_flow as dynamic
+from hlps_jax.train import Programs
+
+def programs(task, agent, **overrides):
+    small = {"seeds": 2, "num_envs": 2, "batch_size": 16, "learning_starts": 0}
+    p = Programs(with_overrides(preset(task, agent), {**small, **overrides}))
+    return p, p.init(jax.random.PRNGKey(0))
+
+found = {}
+ant, state = programs("antmaze", "sac", sac={"hidden": (8,)})
+found["antmaze sac interval"] = dynamic(ant.interval_full.lower(state).as_text())
+net = {"hidden": (8,)}
+hlps, state = programs(
+    "pointmaze",
+    "hlps",
+    learning_starts=32,
+    hlps={"encoder_batch": 8, "high_batch": 8, "low": net, "high": net},
+)
+found["pointmaze hlps interval"] = dynamic(hlps.interval_full.lower(state).as_text())
+evaluation = hlps.evaluate.lower(state.seeds.agent, hlps.eval_key(0))
+found["pointmaze hlps evaluation"] = dynamic(evaluation.as_text())
+partial = hlps.interval.lower(state, jnp.int32(1))
+found["pointmaze hlps partial interval"] = dynamic(partial.as_text())
+print("RESULT" + json.dumps(found))
+"""
+
+
+def test_accelerator_programs_decide_nothing_on_data():
+    """No host sync in the loop: on the accelerator code paths (selects for ``branch`` and the
+    auto-reset, the solver's scan), the full-interval programs of flat SAC on the Ant maze
+    and of HLPS on the point maze, and HLPS's evaluation program, have no loop or
+    conditional that depends on data (each would read back to the host on XLA:GPU). The
+    partial-interval program's traced bound is the one such loop, and it is found."""
+    proc = subprocess.run(
+        [sys.executable, "-c", GPU_PATHS_SCRIPT],
+        cwd=ROOT,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
+    found = json.loads(line[len("RESULT") :])
+    partial = found.pop("pointmaze hlps partial interval")
+    assert found == {name: [] for name in found}, found
+    assert len(partial) == 1 and partial[0].startswith("while:"), partial
+
+
 def test_resume_check_allows_another_dof_padding_only(tmp_path):
     """``check_resumable``: a run resumes with another ``env.dof_padding`` (the same physics:
     a GPU run of Push on the CPU) but not with another batch size; a config.json written
