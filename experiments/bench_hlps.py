@@ -160,7 +160,13 @@ def prepare_ceiling(obs_size, action_size, batch, updates, seeds=1, hidden=HIDDE
 
     args = (state, jax.random.PRNGKey(2))
     compiled, compile_s = benchlib.compile_fn(loop, *args)
-    return {"compiled": compiled, "args": args, "compile_s": compile_s, "updates": updates}
+    return {
+        "compiled": compiled,
+        "args": args,
+        "compile_s": compile_s,
+        "updates": updates,
+        "data": data,
+    }
 
 
 def time_ceiling(p: dict) -> dict:
@@ -204,7 +210,9 @@ def ceiling_fields(ready: dict, env_steps_per_update: float, hlps_sps: float) ->
     """A row's ceiling columns from the prepared ``ready["ceiling"]`` and ``ready["env"]``:
     the ceiling in env steps/s (the bare update rate × the env steps each update serves,
     N / U per seed, × S for S vmapped seeds), HLPS's fraction of it, the env steps alone,
-    and the ceiling with them paid in sequence, as one training step pays them."""
+    and the ceiling with them paid in sequence, as one training step pays them.
+    ``sac_update_ms`` is one update of the prepared loop: with S seeds, one update
+    vmapped over S agents."""
     ceiling = time_ceiling(ready["ceiling"])
     ceiling_sps = ceiling["updates_per_s"] * env_steps_per_update
     env_sps = time_env(ready["env"])["sps"]

@@ -43,59 +43,139 @@ def repeat(count: jax.Array, max_count: int, body, carry):
 
 
 def data_dependent_control_flow(stablehlo_text: str) -> list[str]:
-    """The loops and conditionals of a lowered program (``jit(f).lower(...).as_text()``)
-    whose trip count or branch depends on data: on XLA:GPU each reads a value back to the
-    host (every iteration, or every call) and stalls the kernel stream.
+    """The loops, conditionals and host callbacks of a lowered program
+    (``jax.jit(f).lower(...).as_text()``) that are decided on data. On XLA:GPU a loop
+    without a known trip count copies its predicate to the host every iteration and a
+    conditional every call (unless command buffers capture them,
+    ``--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL``); what that costs a program is
+    a measurement (BENCHMARKS.md), not assumed here.
 
-    A ``stablehlo.while`` is static when its condition returns ``counter < constant`` and
-    nothing else (what ``scan`` and a constant-bound ``fori_loop`` lower to); a
-    ``stablehlo.case`` is static when its index is a constant, or the result of a static
-    ``case`` (``jnp.diagonal`` lowers to such a pair, which XLA folds). Returns one line per
-    dynamic one, ``"while: <condition's result>"`` or ``"case: <op>"``; ``[]`` when the
-    program never decides anything on data."""
+    A ``stablehlo.while`` counts as static when it is a counted loop, what ``scan`` and a
+    constant-bound ``fori_loop`` lower to: its condition returns a comparison of an
+    integer loop variable with a constant, that variable starts from a constant and its
+    body adds a constant to it. A ``stablehlo.case`` or ``stablehlo.if`` is static when its
+    index is a constant, or the result of a static one whose branches return constants
+    (``jnp.diagonal`` lowers to such a pair, which XLA folds). Any host callback
+    (``jax.debug.print``, ``pure_callback``) is reported too.
+
+    Returns one line per finding, ``"while: …"``, ``"case: …"``, ``"if: …"`` or
+    ``"callback: …"``; ``[]`` when the program decides nothing on data. It reads the text as
+    lowered for the backend at hand (a ``jax.default_backend`` faked as ``"gpu"`` selects
+    this library's accelerator branches, not XLA:GPU's own lowering rules), and sees only
+    the program, not Python between calls."""
     lines = stablehlo_text.splitlines()
-    starts = [i for i, line in enumerate(lines) if line.lstrip().startswith("func.func")]
-
-    def static_value(name: str, at: int) -> bool:
-        first = max((s for s in starts if s <= at), default=0)
-        for k in range(at, first - 1, -1):
-            line = lines[k].strip()
-            if line.startswith(f"{name} = ") or line.startswith(f"{name}:"):
-                if "stablehlo.constant" in line:
-                    return True
-                case = re.search(r'"stablehlo\.case"\((%[\w#]+)\)', line)
-                return bool(case) and static_value(case.group(1), k)
-        return False
-
     found = []
     for i, line in enumerate(lines):
-        case = re.search(r'"stablehlo\.case"\((%[\w#]+)\)', line)
-        if case and not static_value(case.group(1), i):
-            found.append(f"case: {line.strip()[:120]}")
-        if "stablehlo.while" in line:
-            block, j = [], i + 1
-            while j < len(lines) and "} do {" not in lines[j]:
-                block.append(lines[j].strip())
-                j += 1
-            if not _counted(block):
-                returned = next((b for b in reversed(block) if "stablehlo.return" in b), "")
-                found.append(f"while: {returned or line.strip()}"[:140])
+        branch_op = _BRANCH.search(line)
+        if branch_op and not _static_index(lines, branch_op.group(2), i):
+            found.append(f"{branch_op.group(1)}: {line.strip()}"[:140])
+        if "stablehlo.while" in line and not _counted_loop(lines, i):
+            found.append(f"while: {line.strip()}"[:140])
+        if "stablehlo.custom_call" in line and "callback" in line:
+            found.append(f"callback: {line.strip()}"[:140])
     return found
 
 
-def _counted(cond_block: list[str]) -> bool:
-    """Whether a ``stablehlo.while`` condition block returns ``counter < constant`` and
-    nothing else (a ``while_loop`` that also tests a value, ``i < n & ~done``, does not)."""
-    returned = next((b for b in reversed(cond_block) if b.startswith("stablehlo.return")), "")
-    result = re.match(r"stablehlo\.return\s+(%[\w#]+)", returned)
-    if not result:
+_BRANCH = re.compile(r'"stablehlo\.(case|if)"\((%[\w#]+)\)')
+_COMPARE = re.compile(
+    r"^(%[\w#]+) = stablehlo\.compare\s+\w+,\s*(%[\w#]+),\s*(%[\w#]+).*\(tensor<[iu]\d+>,"
+)
+
+
+def _function_start(lines: list[str], at: int) -> int:
+    return next((k for k in range(at, -1, -1) if lines[k].lstrip().startswith("func.func")), 0)
+
+
+def _defined_as(lines: list[str], name: str, first: int, last: int) -> str:
+    """The line defining ``name`` between ``first`` and ``last`` (searching back), or ''."""
+    for k in range(last, first - 1, -1):
+        text = lines[k].strip()
+        if text.startswith(f"{name} = ") or text.startswith(f"{name}:"):
+            return text
+    return ""
+
+
+def _is_constant(lines, name, first, last) -> bool:
+    return "stablehlo.constant" in _defined_as(lines, name, first, last)
+
+
+def _regions(lines: list[str], at: int) -> list[tuple[int, int]]:
+    """The ``(first, last)`` line spans of the regions of the op opening at line ``at``
+    (``({ … }, { … })`` of a case/if, ``cond { … } do { … }`` of a while), by brace depth."""
+    spans, depth, begin = [], 0, None
+    for k in range(at, len(lines)):
+        text = lines[k].strip()
+        opening, closing = text.count("{"), text.count("}")
+        if depth == 1 and closing and begin is not None and text.startswith("}"):
+            spans.append((begin, k - 1))
+            begin = None
+        depth += opening - closing
+        if depth == 1 and text.endswith("{"):
+            begin = k + 1
+        if depth <= 0 and k > at:
+            return spans
+        if k == at and depth == 0:
+            begin = None
+            continue
+    return spans
+
+
+def _static_index(lines: list[str], name: str, at: int) -> bool:
+    first = _function_start(lines, at)
+    definition = _defined_as(lines, name, first, at)
+    if "stablehlo.constant" in definition:
+        return True
+    producer = _BRANCH.search(definition)
+    if not producer:
         return False
-    name = result.group(1)
-    compare = next((b for b in cond_block if b.startswith(f"{name} = stablehlo.compare")), "")
-    operands = re.search(r"compare\s+\w+,\s*(%[\w#]+),\s*(%[\w#]+)", compare)
-    if not operands:
+    k = next(j for j in range(at, first - 1, -1) if lines[j].strip() == definition)
+    if not _static_index(lines, producer.group(2), k):
         return False
-    counter, bound = operands.groups()
-    return counter.startswith("%iterArg") and any(
-        b.startswith(f"{bound} = stablehlo.constant") for b in cond_block
+    for begin, end in _regions(lines, k):
+        returned = [
+            t.strip() for t in lines[begin : end + 1] if t.strip().startswith("stablehlo.return")
+        ]
+        names = re.findall(r"%[\w#]+", returned[-1].split(":")[0]) if returned else []
+        if not names or not all(_is_constant(lines, n, begin, end) for n in names):
+            return False
+    return True
+
+
+def _counted_loop(lines: list[str], at: int) -> bool:
+    """Whether the ``stablehlo.while`` at line ``at`` is ``for i in range(c0, c1, c2)``."""
+    spans = _regions(lines, at)
+    if len(spans) != 2:
+        return False
+    (c_first, c_last), (d_first, d_last) = spans
+    cond = [t.strip() for t in lines[c_first : c_last + 1]]
+    returned = re.match(r"stablehlo\.return\s+(%[\w#]+)", cond[-1]) if cond else None
+    compare = None
+    for text in cond if returned else []:
+        match = _COMPARE.match(text)
+        if match and match.group(1) == returned.group(1):
+            compare = match
+    if not compare:
+        return False
+    a, b = compare.group(2), compare.group(3)
+    counter, bound = (a, b) if a.startswith("%iterArg") else (b, a)
+    if not counter.startswith("%iterArg") or not _is_constant(lines, bound, c_first, c_last):
+        return False
+    inits = dict(re.findall(r"(%iterArg[\w]*) = (%[\w#]+)", lines[at]))
+    first = _function_start(lines, at)
+    if counter not in inits or not _is_constant(lines, inits[counter], first, at):
+        return False
+    body_return = lines[d_last].strip()
+    outputs = (
+        re.findall(r"%[\w#]+", body_return.split(":")[0])
+        if body_return.startswith("stablehlo.return")
+        else []
     )
+    position = list(inits).index(counter)
+    if position >= len(outputs):
+        return False
+    step = _defined_as(lines, outputs[position], d_first, d_last)
+    add = re.match(r"^%[\w#]+ = stablehlo\.add (%[\w#]+), (%[\w#]+)", step)
+    if not add or counter not in add.groups():
+        return False
+    other = add.group(2) if add.group(1) == counter else add.group(1)
+    return _is_constant(lines, other, d_first, d_last)

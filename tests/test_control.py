@@ -57,11 +57,15 @@ def test_auto_reset_select_path_equals_the_conditional_path(monkeypatch):
 
 def test_data_dependent_control_flow_finds_the_loops_and_branches_decided_on_data():
     """Static: a scan, a fori_loop with constant bounds, jnp.diagonal's constant case pair.
-    Dynamic (each a host read on XLA:GPU): a fori_loop with a traced bound, a while_loop
-    that also tests a value (MJX's solver), a cond on a traced predicate."""
+    Decided on data (each a host read on XLA:GPU): a fori_loop with a traced bound, a
+    while_loop that also tests a value (MJX's solver), loops whose variable starts from an
+    input, steps by an input or is a float, a cond on a traced predicate, a host callback."""
 
     def lowered(f, *args):
         return jax.jit(f).lower(*args).as_text()
+
+    def loop(cond, body, init):
+        return lambda *args: jax.lax.while_loop(cond, body, init(*args))
 
     x = jnp.arange(3.0)
     static = {
@@ -69,17 +73,43 @@ def test_data_dependent_control_flow_finds_the_loops_and_branches_decided_on_dat
         "fori": lowered(lambda x: jax.lax.fori_loop(0, 4, lambda i, c: c + i, x), x),
         "diagonal": lowered(jnp.diagonal, jnp.eye(3)),
     }
+    assert "stablehlo.while" in static["scan"] and "stablehlo.while" in static["fori"]
+    assert "stablehlo.case" in static["diagonal"]  # the constant pair the rule is for
     for name, text in static.items():
         assert data_dependent_control_flow(text) == [], name
-    traced_bound = lowered(lambda n, x: jax.lax.fori_loop(0, n, lambda i, c: c + i, x), 3, x)
-    converging = lowered(
-        lambda x: jax.lax.while_loop(
-            lambda c: (c[0] < 5) & (jnp.sum(c[1]) > 0.1), lambda c: (c[0] + 1, c[1] / 2), (0, x)
-        )[1],
-        x,
-    )
-    on_data = lowered(lambda p, x: jax.lax.cond(p, lambda v: 2 * v, lambda v: v, x), True, x)
-    found = [data_dependent_control_flow(t) for t in (traced_bound, converging, on_data)]
-    assert [len(f) for f in found] == [1, 1, 1], found
-    assert found[0][0].startswith("while:") and found[1][0].startswith("while:")
-    assert found[2][0].startswith("case:")
+    n = jnp.int32(3)
+    dynamic = {
+        "traced bound": lowered(lambda n, x: jax.lax.fori_loop(0, n, lambda i, c: c + i, x), n, x),
+        "converging": lowered(
+            loop(
+                lambda c: (c[0] < 5) & (jnp.sum(c[1]) > 0.1),
+                lambda c: (c[0] + 1, c[1] / 2),
+                lambda x: (0, x),
+            ),
+            x,
+        ),
+        "input start": lowered(loop(lambda i: i < 10, lambda i: i + 1, lambda n: n), n),
+        "input step": lowered(
+            loop(lambda c: c[0] < 10, lambda c: (c[0] + c[1], c[1]), lambda n: (0, n)), n
+        ),
+        "doubling": lowered(loop(lambda i: i < 100, lambda i: 2 * i, lambda n: jnp.int32(1)), n),
+        "float time": lowered(
+            loop(lambda t: t < 1.0, lambda t: t + 0.1 * (1.1 - t), lambda x: x[0]), x
+        ),
+        "cond": lowered(lambda p, x: jax.lax.cond(p, lambda v: 2 * v, lambda v: v, x), True, x),
+        "callback": lowered(lambda x: (jax.debug.print("{}", x[0]), 2 * x)[1], x),
+    }
+    kinds = {
+        name: [f.split(":")[0] for f in data_dependent_control_flow(t)]
+        for name, t in dynamic.items()
+    }
+    assert kinds == {
+        "traced bound": ["while"],
+        "converging": ["while"],
+        "input start": ["while"],
+        "input step": ["while"],
+        "doubling": ["while"],
+        "float time": ["while"],
+        "cond": ["case"],
+        "callback": ["callback"],
+    }, kinds

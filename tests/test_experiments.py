@@ -132,9 +132,9 @@ def test_bench_hlps_rejects_bad_rows_before_timing_any(capsys, tmp_path):
 
 def test_bench_hlps_vmapped_ceiling_runs_independent_agents():
     """The S-seed ceiling of bench-hlps's seed row: every update is vmap(sac.update) over S
-    agents with their own batches (drawn from different keys), so one call returns
-    [updates, S] finite critic losses that differ between seeds, and the state carries a
-    leading seed axis."""
+    agents, each with a batch of its own, so one call returns [updates, S] finite critic
+    losses that differ between seeds, and the state and the batches carry a leading seed
+    axis."""
     import jax
 
     from experiments import bench_hlps
@@ -145,7 +145,24 @@ def test_bench_hlps_vmapped_ceiling_runs_independent_agents():
     assert losses.shape == (3, 2) and np.isfinite(losses).all()
     assert not np.allclose(losses[:, 0], losses[:, 1])
     assert jax.tree.leaves(p["args"][0])[0].shape[0] == 2
+    obs = np.asarray(p["data"].obs)
+    assert obs.shape == (2, 8, 5) and not np.allclose(obs[0], obs[1])  # a batch per seed
     assert bench_hlps.time_ceiling(p)["updates_per_s"] > 0
+
+
+def test_bench_hlps_ceiling_columns(monkeypatch):
+    """ceiling_fields: env steps/s = updates/s × the env steps one update serves (S·N/U),
+    the fraction of it, and the sequential ceiling + env."""
+    from experiments import bench_hlps
+
+    monkeypatch.setattr(bench_hlps, "time_ceiling", lambda p: {"updates_per_s": 400.0})
+    monkeypatch.setattr(bench_hlps, "time_env", lambda p: {"sps": 3000.0})
+    seeds, n, u = 10, 256, 256
+    row = bench_hlps.ceiling_fields({"ceiling": None, "env": None}, seeds * n / u, 1000.0)
+    assert row["ceiling_sps"] == 4000.0 and row["of_ceiling"] == 0.25
+    assert row["sac_update_ms"] == 2.5 and row["env_sps"] == 3000.0
+    np.testing.assert_allclose(row["ceiling_with_env_sps"], 1 / (1 / 4000 + 1 / 3000))
+    np.testing.assert_allclose(row["of_ceiling_with_env"], 1000 / row["ceiling_with_env_sps"])
 
 
 def synthetic_rows(experiment="table3", tasks=("antmaze", "antpush"), seeds=3, points=5):

@@ -424,11 +424,13 @@ print("RESULT" + json.dumps(found))
 
 
 def test_accelerator_programs_decide_nothing_on_data():
-    """No host sync in the loop: on the accelerator code paths (selects for ``branch`` and the
-    auto-reset, the solver's scan), the full-interval programs of flat SAC on the Ant maze
-    and of HLPS on the point maze, and HLPS's evaluation program, have no loop or
-    conditional that depends on data (each would read back to the host on XLA:GPU). The
-    partial-interval program's traced bound is the one such loop, and it is found."""
+    """On the accelerator code paths (selects for ``branch`` and the auto-reset, the solver's
+    scan), the lowered full-interval programs of flat SAC on the Ant maze and of HLPS on the
+    point maze, and HLPS's evaluation program, have no loop, conditional or host callback
+    decided on data (``data_dependent_control_flow``; on XLA:GPU each would copy a predicate
+    to the host). The partial-interval program's traced bound is the one such loop, and it
+    is found. HLPS on the Ant tasks is not lowered here (≈ 40 s per Ant program on this
+    CPU): its Ant parts are the flat trainer's, its own the point maze's."""
     proc = subprocess.run(
         [sys.executable, "-c", GPU_PATHS_SCRIPT],
         cwd=ROOT,

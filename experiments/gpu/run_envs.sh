@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # GPU command for the task suite (#3): bench-env at N = 4096, one task per program (each with
-# the plain-ant ceiling in the same run), then the small-N rows (N 1, 64, 1024) of antmaze;
+# the plain-ant ceiling in the same run), then the small-N rows (N 1, 64, 1024) of the SMALL
+# tasks (default antmaze) in one process;
 # highest matmul precision (physics). Every program has its own timeout, cut to what is left of
 # BUDGET (default 540 s, under the 600 s command cap), so partial results survive and the
 # command always returns; past 8 files, common.sh packs $OUT into results.tar.
@@ -24,6 +25,11 @@ for task in ${TASKS-antmaze antpush antfall}; do
 done
 # SMALL: the N 1, 64, 1024 rows (one process, compiled side by side); SMALL= skips them.
 # The tag is SMALL with its commas as dashes (a file name with a comma does not come back
-# from $OUT); SMALL_TIMEOUT caps the process (default 120 s: one task's three programs).
-[ -z "${SMALL-antmaze}" ] || bench "$(tr , - <<< "${SMALL-antmaze}")-small" \
-  "${SMALL_TIMEOUT:-120}" --tasks "${SMALL-antmaze}" --envs 1,64,1024
+# from $OUT); SMALL_TIMEOUT caps the process, by default 80 s per program group (the plain
+# ant's and each task's three N): on an H200 two tasks took 174-204 s (2026-12-20).
+small=${SMALL-antmaze}
+if [ -n "$small" ]; then
+  groups=$(( $(tr , '\n' <<< "$small" | wc -l) + 1 ))
+  bench "$(tr , - <<< "$small")-small" "${SMALL_TIMEOUT:-$((80 * groups))}" \
+    --tasks "$small" --envs 1,64,1024
+fi
