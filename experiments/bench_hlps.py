@@ -272,8 +272,11 @@ def main(argv=None) -> None:
         ns = [int(x) for x in args.envs.split(",") if x]
     except ValueError:
         parser.error(f"--envs must be comma-separated integers, got {args.envs!r}")
-    if not ns or min(ns) < 1 or args.steps < 1 or args.seeds < 1:
-        parser.error("--envs, --steps and --seeds must be >= 1")
+    counts = {"--steps": args.steps, "--seeds": args.seeds, "--seeds-envs": args.seeds_envs}
+    counts.update({"--batch": args.batch, "--envs": min(ns, default=0)})
+    bad = [name for name, value in counts.items() if value < 1]
+    if bad:
+        parser.error(f"{', '.join(bad)}: must be >= 1 (--envs: a comma list of N >= 1)")
     try:
         benchlib.compile_threads(args.compile_threads, 1)
     except ValueError as e:

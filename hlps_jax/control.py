@@ -114,9 +114,6 @@ def _regions(lines: list[str], at: int) -> list[tuple[int, int]]:
             begin = k + 1
         if depth <= 0 and k > at:
             return spans
-        if k == at and depth == 0:
-            begin = None
-            continue
     return spans
 
 

@@ -121,6 +121,8 @@ def test_bench_hlps_rejects_bad_rows_before_timing_any(capsys, tmp_path):
         (["--variant", "hlps.nosuch=1"], "nosuch"),
         (["--variant", "hlps.k=10,num_envs=4"], "num_envs set by the benchmark itself"),
         (["--methods", "ppo"], "--methods ppo: allowed"),
+        (["--seeds-envs", "0", "--batch", "0"], "--seeds-envs, --batch: must be >= 1"),
+        (["--envs", "4,0"], "--envs: must be >= 1"),
     ]:
         with pytest.raises(SystemExit) as err:
             bench_hlps.main(["--task", "pointmaze", "--out", str(tmp_path), *argv])
