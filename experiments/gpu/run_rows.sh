@@ -23,6 +23,7 @@ declare -A ARGS=(
   [hlps-n2048]="bench_hlps --envs 2048 --no-seed-rows --no-flat"
   [hlps-seeds-n16]="bench_hlps --envs 16 --only-seed-rows --seeds 10 --seeds-envs 16"
   [hlps-seeds-n256]="bench_hlps --envs 256 --only-seed-rows --seeds 10 --seeds-envs 256"
+  [hlps-seeds-n1024]="bench_hlps --envs 1024 --only-seed-rows --seeds 10 --seeds-envs 1024"
 )
 [ -n "${ROWS:-}" ] || { echo "set ROWS to some of: ${!ARGS[*]}"; exit 2; }
 for row in $ROWS; do
