@@ -160,6 +160,21 @@ def _git_commit() -> str:
         return "unknown"
 
 
+def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The host CPU's model name (Linux), else ``platform.processor()`` or ``"unknown"``.
+    Recorded because XLA:CPU's code, and so the float results of a CPU run, can depend on
+    the CPU: the same commit's learning check gave other numbers on another host."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and value.strip():
+                    return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def environment() -> dict:
     """Device, versions and flags of this run."""
     device = jax.devices()[0]
@@ -185,6 +200,7 @@ def environment() -> dict:
         "device_count": jax.device_count(),
         "host_cpus": os.cpu_count(),
         "host": platform.machine(),
+        "cpu_model": cpu_model(),
         "versions": versions,
         "flags": {
             "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),

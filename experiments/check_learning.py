@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from experiments import benchlib
 from hlps_jax import train
 from hlps_jax.config import preset, set_overrides, with_overrides
 
@@ -56,6 +57,11 @@ def main(argv=None) -> int:
     print(
         f"check-learning: {args.agent} on {args.task}, {config.steps} env steps x {config.seeds} "
         f"seeds, {config.num_envs} envs, target eval success {args.target}"
+    )
+    env = benchlib.environment()  # CPU float results can depend on the CPU: say which
+    print(
+        f"host: {env['cpu_model']} ({env['host_cpus']} cores), {env['platform']}, "
+        f"jax {env['versions']['jax']}, commit {env['git_commit']}"
     )
     t0 = time.perf_counter()
     try:

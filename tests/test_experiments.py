@@ -323,6 +323,17 @@ def test_compilation_cache_for_training_only_never_for_benchmarks():
         jax.config.update("jax_enable_compilation_cache", before)
 
 
+def test_cpu_model_reads_the_model_name_and_falls_back(tmp_path):
+    from experiments import benchlib
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nvendor_id\t: X\nmodel name\t: Test CPU 9000\n")
+    assert benchlib.cpu_model(str(info)) == "Test CPU 9000"
+    missing = benchlib.cpu_model(str(tmp_path / "none"))
+    assert missing and missing != "Test CPU 9000"
+    assert benchlib.environment()["cpu_model"]
+
+
 def test_bench_devices_refuses_device_counts_it_cannot_run(capsys):
     from experiments import bench_devices
 
