@@ -1,9 +1,10 @@
 """``make check-learning``: HLPS on ``pointmaze`` (a point mass in the U-maze) with its preset,
 printing the evaluation curve. It passes (exit 0) when the mean eval-goal success over the
-seeds reaches ``--target`` (0.8) at some evaluation within the step budget; a learning check
-anyone can run on a CPU, not a timed test.
+seeds reaches ``--target`` (0.8) at some evaluation within the step budget, and stops there
+(``--full`` trains the whole budget, for the curve after it); a learning check anyone can run
+on a CPU, not a timed test.
 
-    python -m experiments.check_learning [--steps N] [--seeds 2] [--target 0.8]
+    python -m experiments.check_learning [--steps N] [--seeds 2] [--target 0.8] [--full]
         [--set hlps.k=5 --set num_envs=16 ...]
 """
 
@@ -28,6 +29,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--target", type=float, default=0.8)
+    parser.add_argument(
+        "--full",
+        action="store_true",
+        help="train the whole step budget (default: stop at the first evaluation that passes)",
+    )
     parser.add_argument(
         "--set",
         action="append",
@@ -73,7 +79,10 @@ def main(argv=None) -> int:
     def log(line):
         print(f"  {line}")
 
-    _, rows = fn(log=log)
+    def passed(interval_rows) -> bool:  # the mean over seeds of one evaluation
+        return float(np.mean([r["success_eval_goal"] for r in interval_rows])) >= args.target
+
+    _, rows = fn(log=log, stop_when=None if args.full else passed)
     print(  # the table after the training log, not above it
         f"{'env_steps':>9} {'eval_goal':>9} {'random':>7} {'repr':>7} {'|z-g|':>7} "
         f"{'k-dist':>7} {'drift':>7} {'steps/s':>8}"

@@ -609,9 +609,12 @@ def _rows(config, agent, env_steps, sums, evals, sps, wall):
 
 def make_train(config: TrainConfig, env=None, agent=None):
     """``train(rng=None, run_dir=None, progress=False, log=print, steps=None,
-    time_limit=None) → (TrainState, rows)``; ``steps`` and ``time_limit`` override the
-    config's (same compiled programs). ``train.stopped_early`` is set after each call: True
-    when the time limit ended it before ``steps``.
+    time_limit=None, stop_when=None) → (TrainState, rows)``; ``steps`` and ``time_limit``
+    override the config's (same compiled programs). ``stop_when(rows) → bool``, called on
+    each interval's rows (one per seed) after its evaluation, ends the run there when it
+    returns True (with a checkpoint where there is a ``run_dir``), e.g. once a learning check
+    has passed. ``train.stopped_early`` is set after each call: True when the time limit or
+    ``stop_when`` ended it before ``steps``.
 
     Without ``run_dir`` nothing is written. With it: ``config.json``, ``metrics.csv``,
     TensorBoard events and orbax checkpoints go there, and an existing checkpoint is resumed.
@@ -620,7 +623,13 @@ def make_train(config: TrainConfig, env=None, agent=None):
     programs = Programs(config, env, agent)
 
     def train(
-        rng=None, run_dir=None, progress: bool = False, log=print, steps=None, time_limit=None
+        rng=None,
+        run_dir=None,
+        progress: bool = False,
+        log=print,
+        steps=None,
+        time_limit=None,
+        stop_when=None,
     ):
         cfg = config if steps is None else dataclasses.replace(config, steps=steps)
         limit = cfg.time_limit if time_limit is None else time_limit
@@ -755,6 +764,13 @@ def make_train(config: TrainConfig, env=None, agent=None):
                         f"eval success {success:.2f} (mean of {cfg.seeds} seeds)"
                         + _progress_extras(rows)
                     )
+                if stop_when is not None and step < total and stop_when(rows):
+                    if checkpointer is not None and last_ckpt != step:
+                        checkpointer.save(step, state, {"env_steps": env_steps, "step": step})
+                        last_ckpt = step
+                    log(f"stop_when: stopped at env step {env_steps} of {total * n_envs}")
+                    train.stopped_early = True
+                    break
         finally:
             if bar is not None:
                 bar.close()

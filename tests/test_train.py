@@ -186,6 +186,26 @@ def test_time_limit_stops_at_an_interval_boundary_with_a_checkpoint_and_resumes(
     assert leaves_equal(resumed, point_run["state"])
 
 
+def test_stop_when_ends_the_run_after_the_interval_it_accepts_and_resumes(point_run, tmp_path):
+    """stop_when sees each interval's rows (one per seed) after their evaluation; True ends
+    the run there with a checkpoint, and the same call without it resumes bit-identically."""
+    fn, seen, logs = point_run["train"], [], []
+
+    def stop_when(rows):
+        seen.append([r["env_steps"] for r in rows])
+        return True
+
+    _, rows = fn(run_dir=tmp_path / "s", log=logs.append, stop_when=stop_when)
+    assert fn.stopped_early and seen == [[2000, 2000]]
+    assert [r["env_steps"] for r in rows] == [2000, 2000]
+    assert any("stop_when: stopped at env step 2000 of 4000" in line for line in logs)
+    assert checkpoint.Checkpointer(tmp_path / "s" / "checkpoints").latest_step() == 500
+    resumed, rows = fn(run_dir=tmp_path / "s", log=lambda *_: None, stop_when=lambda r: False)
+    assert not fn.stopped_early
+    assert [r["env_steps"] for r in rows] == [4000, 4000]
+    assert leaves_equal(resumed, point_run["state"])
+
+
 def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path):
     state = point_run["state"]
     ckpt = checkpoint.Checkpointer(tmp_path / "ckpt")
