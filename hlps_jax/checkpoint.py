@@ -67,6 +67,11 @@ class Checkpointer:
             ),
         )
 
+    def close(self) -> None:
+        """Release orbax's manager (its handlers and their event loop); left to the garbage
+        collector, a manager can close its loop late and warn "Event loop is closed"."""
+        self.manager.close()
+
     def latest_step(self) -> int | None:
         self.manager.reload()
         return self.manager.latest_step()

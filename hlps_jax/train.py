@@ -776,6 +776,8 @@ def make_train(config: TrainConfig, env=None, agent=None):
                 bar.close()
             if run_log is not None:
                 run_log.close()
+            if checkpointer is not None:
+                checkpointer.close()
         return state, rows_all
 
     train.programs = programs

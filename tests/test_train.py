@@ -236,6 +236,8 @@ def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path)
         f.write_bytes(b"junk")
     with pytest.raises(ValueError, match="checkpoint 5 under .* could not be read: .*damaged"):
         checkpoint.Checkpointer(tmp_path / "ckpt").restore(jax.eval_shape(lambda: state))
+    fresh.close()  # releases orbax's manager; the checkpoints stay readable
+    assert checkpoint.Checkpointer(tmp_path / "ckpt").latest_step() == 5
 
 
 def test_save_fsyncs_every_file_and_directory_of_the_step(tmp_path, monkeypatch):
