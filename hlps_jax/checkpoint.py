@@ -72,6 +72,12 @@ class Checkpointer:
         collector, a manager can close its loop late and warn "Event loop is closed"."""
         self.manager.close()
 
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def latest_step(self) -> int | None:
         self.manager.reload()
         return self.manager.latest_step()
@@ -200,4 +206,5 @@ def latest_step(directory: str | os.PathLike) -> int | None:
     creating nothing."""
     if not os.path.isdir(directory):
         return None
-    return Checkpointer(directory, create=False).latest_step()
+    with Checkpointer(directory, create=False) as reader:
+        return reader.latest_step()

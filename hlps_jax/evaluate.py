@@ -37,9 +37,9 @@ def load(run_dir: Path):
     step = latest_step(run_dir / "checkpoints")
     if step is None:
         raise ValueError(f"run {run_dir} has no checkpoint yet")
-    ckpt = Checkpointer(run_dir / "checkpoints", create=False)
     programs = Programs(config)
-    state, meta = ckpt.restore(jax.eval_shape(programs.init, jax.random.PRNGKey(0)), step)
+    with Checkpointer(run_dir / "checkpoints", create=False) as ckpt:
+        state, meta = ckpt.restore(jax.eval_shape(programs.init, jax.random.PRNGKey(0)), step)
     return config, programs, jax.device_put(state), int(meta["env_steps"])
 
 

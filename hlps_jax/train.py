@@ -701,6 +701,14 @@ def make_train(config: TrainConfig, env=None, agent=None):
         # seconds per step (the interval may have been short: a resume, an uneven end) and
         # its fixed part (evaluation, logs, checkpoint). None before the first interval.
         step_s = overhead_s = None
+
+        def save_unless_saved(state, step, last_ckpt):
+            """An early stop's checkpoint (none if this step has one); the new latest step."""
+            if checkpointer is None or last_ckpt == step:
+                return last_ckpt
+            checkpointer.save(step, state, {"env_steps": step * n_envs, "step": step})
+            return step
+
         try:
             while step < total:
                 n = min((step // per_interval + 1) * per_interval, total) - step
@@ -713,11 +721,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
 
                         stop = bool(multihost_utils.broadcast_one_to_all(np.bool_(stop)))
                     if stop:
-                        if checkpointer is not None and last_ckpt != step:
-                            checkpointer.save(
-                                step, state, {"env_steps": step * n_envs, "step": step}
-                            )
-                            last_ckpt = step
+                        last_ckpt = save_unless_saved(state, step, last_ckpt)
                         log(
                             f"time limit {limit:g} s: stopped at env step {step * n_envs} of "
                             f"{total * n_envs} (the next interval would end at "
@@ -765,9 +769,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
                         + _progress_extras(rows)
                     )
                 if stop_when is not None and step < total and stop_when(rows):
-                    if checkpointer is not None and last_ckpt != step:
-                        checkpointer.save(step, state, {"env_steps": env_steps, "step": step})
-                        last_ckpt = step
+                    last_ckpt = save_unless_saved(state, step, last_ckpt)
                     log(f"stop_when: stopped at env step {env_steps} of {total * n_envs}")
                     train.stopped_early = True
                     break
@@ -791,8 +793,8 @@ def _run_dir(config: TrainConfig, name: str) -> Path:
 
 
 def check_init_from(config: TrainConfig):
-    """``(source config, Checkpointer, latest step)`` of ``config.init_from``, or a
-    ``ValueError`` saying what is missing."""
+    """``(source config, latest step)`` of ``config.init_from``, or a ``ValueError`` saying
+    what is missing."""
     source = _run_dir(config, config.init_from)
     if not (source / "config.json").exists():
         raise ValueError(
@@ -807,7 +809,7 @@ def check_init_from(config: TrainConfig):
     step = latest_step(source / "checkpoints")
     if step is None:
         raise ValueError(f"init_from {config.init_from!r}: no checkpoint in {source}")
-    return src_cfg, Checkpointer(source / "checkpoints", create=False), step
+    return src_cfg, step
 
 
 def transfer(programs: Programs, state: TrainState, config: TrainConfig) -> TrainState:
@@ -819,9 +821,11 @@ def transfer(programs: Programs, state: TrainState, config: TrainConfig) -> Trai
     Raises ``ValueError`` when the source is missing, is not an HLPS run, or its networks do
     not fit (another robot, latent size or hidden sizes).
     """
-    src_cfg, ckpt, step = check_init_from(config)
+    src_cfg, step = check_init_from(config)
     src = Programs(src_cfg)
-    restored, _ = ckpt.restore(jax.eval_shape(src.init, jax.random.PRNGKey(0)), step)
+    source = _run_dir(config, config.init_from) / "checkpoints"
+    with Checkpointer(source, create=False) as ckpt:
+        restored, _ = ckpt.restore(jax.eval_shape(src.init, jax.random.PRNGKey(0)), step)
     old = restored.seeds.agent
     pick = np.arange(config.seeds) % src_cfg.seeds
     moved = {

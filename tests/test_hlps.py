@@ -541,7 +541,7 @@ def test_config_rejects_windows_longer_than_the_warm_up():
 
 
 def test_init_from_transfers_encoder_gp_and_low_level_only(hlps_run):
-    from hlps_jax.checkpoint import Checkpointer
+    from hlps_jax.checkpoint import latest_step
 
     # pointmaze → point: the same robot (a 2-d point) on another task, like Fall → Push
     cfg = with_overrides(
@@ -551,9 +551,7 @@ def test_init_from_transfers_encoder_gp_and_low_level_only(hlps_run):
     fresh = programs.init(jax.random.PRNGKey(1))
     moved = train.transfer(programs, fresh, cfg)
     source = hlps_run["state"].seeds.agent  # == its latest checkpoint (saved at the end)
-    assert Checkpointer(hlps_run["dir"] / "checkpoints").latest_step() == int(
-        hlps_run["state"].step
-    )
+    assert latest_step(hlps_run["dir"] / "checkpoints") == int(hlps_run["state"].step)
     for name in ("encoder_params", "gp", "low"):
         for a, b in zip(
             jax.tree.leaves(getattr(moved.seeds.agent, name)),

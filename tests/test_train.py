@@ -145,7 +145,8 @@ def test_outputs_of_a_run(point_run):
     assert float(rows[-1]["env_steps_per_s"]) > 0
     assert TrainConfig.from_dict(json.load(open(run_dir / "config.json"))) == cfg
     assert any(p.name.startswith("events.out.tfevents") for p in (run_dir / "tb").iterdir())
-    assert checkpoint.Checkpointer(run_dir / "checkpoints").all_steps() == [500, 1000]
+    with checkpoint.Checkpointer(run_dir / "checkpoints") as reader:
+        assert reader.all_steps() == [500, 1000]
 
 
 def test_resume_is_bit_identical_to_an_uninterrupted_run(point_run, tmp_path):
@@ -179,7 +180,7 @@ def test_time_limit_stops_at_an_interval_boundary_with_a_checkpoint_and_resumes(
     assert fn.stopped_early
     assert [r["env_steps"] for r in rows] == [2000, 2000]
     assert any("time limit" in line and "stopped at env step 2000 of 4000" in line for line in logs)
-    assert checkpoint.Checkpointer(tmp_path / "t" / "checkpoints").latest_step() == 500
+    assert checkpoint.latest_step(tmp_path / "t" / "checkpoints") == 500
     resumed, rows = fn(run_dir=tmp_path / "t", log=lambda *_: None)
     assert not fn.stopped_early
     assert [r["env_steps"] for r in rows] == [4000, 4000]
@@ -199,7 +200,7 @@ def test_stop_when_ends_the_run_after_the_interval_it_accepts_and_resumes(point_
     assert fn.stopped_early and seen == [[2000, 2000]]
     assert [r["env_steps"] for r in rows] == [2000, 2000]
     assert any("stop_when: stopped at env step 2000 of 4000" in line for line in logs)
-    assert checkpoint.Checkpointer(tmp_path / "s" / "checkpoints").latest_step() == 500
+    assert checkpoint.latest_step(tmp_path / "s" / "checkpoints") == 500
     resumed, rows = fn(run_dir=tmp_path / "s", log=lambda *_: None, stop_when=lambda r: False)
     assert not fn.stopped_early
     assert [r["env_steps"] for r in rows] == [4000, 4000]
@@ -214,6 +215,7 @@ def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path)
     with pytest.raises(TypeError, match="not JSON serializable"):
         ckpt.save(6, state, {"env_steps": object()})
     assert any(".orbax-checkpoint-tmp" in p.name for p in (tmp_path / "ckpt").iterdir())
+    ckpt.close()
     fresh = checkpoint.Checkpointer(tmp_path / "ckpt")
     assert fresh.latest_step() == 5
     restored, meta = fresh.restore(jax.eval_shape(lambda: state))
@@ -234,10 +236,11 @@ def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path)
     # The layout fits but the array files are damaged: "could not be read", not "does not fit".
     for f in (tmp_path / "ckpt" / "5" / "state").rglob("d/*"):
         f.write_bytes(b"junk")
-    with pytest.raises(ValueError, match="checkpoint 5 under .* could not be read: .*damaged"):
-        checkpoint.Checkpointer(tmp_path / "ckpt").restore(jax.eval_shape(lambda: state))
+    with checkpoint.Checkpointer(tmp_path / "ckpt") as reader:
+        with pytest.raises(ValueError, match="checkpoint 5 under .* could not be read: .*damag"):
+            reader.restore(jax.eval_shape(lambda: state))
     fresh.close()  # releases orbax's manager; the checkpoints stay readable
-    assert checkpoint.Checkpointer(tmp_path / "ckpt").latest_step() == 5
+    assert checkpoint.latest_step(tmp_path / "ckpt") == 5
 
 
 def test_save_fsyncs_every_file_and_directory_of_the_step(tmp_path, monkeypatch):
