@@ -207,6 +207,11 @@ def test_stop_when_ends_the_run_after_the_interval_it_accepts_and_resumes(point_
     assert leaves_equal(resumed, point_run["state"])
 
 
+# The save made to fail below fails in orbax's writer thread (orbax logs its traceback), and
+# under pytest an unraisable asyncio "Event loop is closed" follows at a garbage collection
+# (seen at 53a4bda too, before readers were closed; a script with the same steps shows none).
+# Only that warning is ignored, in this one test.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path):
     state = point_run["state"]
     ckpt = checkpoint.Checkpointer(tmp_path / "ckpt")
