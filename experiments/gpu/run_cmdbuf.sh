@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# GPU command for XLA's CUDA-graph command buffers (docs/gpu-notes.md plan item 0d): bench_env's
+# step time of N envs (the plain ant beside ${TASKS}) with the command buffers extended to
+# while loops and conditionals (tag cmdbuf-on) and switched off (cmdbuf-off), one after the
+# other in the same command. The env's step is a chain of small launches at N <= 256 (its
+# latency, not its FLOPs, sets the rate there); a command buffer replays such a chain as one
+# CUDA graph. Highest matmul precision (physics). bench_env records XLA_FLAGS in its JSON.
+# Tags are plain words: a file name with '+' or ',' does not come back from $OUT.
+# Usage on the device, from the repo root with .whl carried (timeout_s >= 2 x CMDBUF_TIMEOUT
+# + 30): bash experiments/gpu/run_cmdbuf.sh          # N=1,256 by default
+source "$(dirname "$0")/common.sh"
+export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
+for mode in on off; do
+  flags=--xla_gpu_enable_command_buffer=
+  [ "$mode" = on ] && flags+=+WHILE,+CONDITIONAL
+  XLA_FLAGS="$flags" timeout "$(left "${CMDBUF_TIMEOUT:-130}")" python3 -m experiments.bench_env \
+    --tasks "${TASKS:-antpush}" --envs "${N:-1,256}" --steps 20 --repeats 3 \
+    --out "$OUT" --tag "cmdbuf-$mode" > "$OUT/cmdbuf-$mode.log" 2>&1
+  echo "bench_env $flags rc=$?"; grep -v -i "warp\|deprecat" "$OUT/cmdbuf-$mode.log" | tail -6
+done
