@@ -611,9 +611,10 @@ def make_train(config: TrainConfig, env=None, agent=None):
     """``train(rng=None, run_dir=None, progress=False, log=print, steps=None,
     time_limit=None, stop_when=None) → (TrainState, rows)``; ``steps`` and ``time_limit``
     override the config's (same compiled programs). ``stop_when(rows) → bool``, called on
-    each interval's rows (one per seed) after its evaluation, ends the run there when it
-    returns True (with a checkpoint where there is a ``run_dir``), e.g. once a learning check
-    has passed. ``train.stopped_early`` is set after each call: True when the time limit or
+    each interval's rows (one per seed) after its evaluation (all but the last interval's,
+    which ends the run anyway), ends the run there when it returns True (with a checkpoint
+    where there is a ``run_dir``), e.g. once a learning check has passed.
+    ``train.stopped_early`` is set after each call: True when the time limit or
     ``stop_when`` ended it before ``steps``.
 
     Without ``run_dir`` nothing is written. With it: ``config.json``, ``metrics.csv``,
