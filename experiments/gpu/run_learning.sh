@@ -16,18 +16,24 @@
 # command) and run `make figures` here (results/table3-gpu/README.md says how it was done).
 # Usage on the device, from the repo root with .whl carried:
 #   TASK=antmaze NOISE=0.0 UPD=256 bash experiments/gpu/run_learning.sh
+# BUDGET (seconds for the whole command, setup and copy-out included) must stay below the run
+# tool's timeout_s: pass timeout_s 600 (the cap) with the default BUDGET=590, or BUDGET =
+# timeout_s - 10. On 2026-12-24 a call with timeout_s 570 (BUDGET then 540, the trainer's own
+# limit 540 s from its start, plus ~25 s of setup) was killed whole, and nothing came back.
+BUDGET=${BUDGET:-590}
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64} EVAL=${EVAL:-50000}
 # Whole evaluation intervals (else the trainer also compiles its partial-interval program).
 STEPS=${STEPS:-$(python3 -c "print(12 * max(1, round($EVAL / $N)) * $N)")}
-run=${TASK}_hlps_gpu
+# RUNS_DIR: where the trainer writes its run (checkpoints stay there; default /tmp/runs).
+run=${TASK}_hlps_gpu runs=${RUNS_DIR:-/tmp/runs}
 args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
       --steps "$STEPS" --eval-every "$EVAL"
       --utd "$(python3 -c "print($UPD / $N)")" --batch-size "$((128 * N / UPD))"
       --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
-      --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir /tmp/runs --run "$run" --quiet
-      --time-limit "${TIME_LIMIT:-540}" --devices "${DEVICES:-1}")
+      --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir "$runs" --run "$run" --quiet
+      --time-limit "${TIME_LIMIT:-$(tl=$((BUDGET - SECONDS - 30)); echo $((tl < 540 ? tl : 540)))}" --devices "${DEVICES:-1}")
 if [ "${LR_SCALE:-1}" != 1 ]; then
   lr() { python3 -c "print($1 * ${LR_SCALE})"; }
   args+=(--hlps.low.actor-lr "$(lr 2e-4)" --hlps.low.critic-lr "$(lr 2e-4)"
@@ -39,12 +45,16 @@ echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
 echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
 # --time-limit ends the run at the last interval boundary that fits (its evaluation done);
 # the timeout is only a guard (#8 lost its 300 k interval to a bare timeout).
-timeout "${TRAIN_TIMEOUT:-565}" python3 -m hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
-echo "train rc=$?"; grep -v -i warp "$OUT/train.log" | tail -15
+# metrics.csv is copied out every 15 s, so a command cut off by the tool still brings back the
+# evaluations it finished.
+( while sleep 15; do cp -f "$runs/$run/metrics.csv" "$OUT/metrics.csv"; done ) > /dev/null 2>&1 &
+copier=$!
+timeout "${TRAIN_TIMEOUT:-$(left 565)}" python3 -m hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
+echo "train rc=$?"; kill "$copier" 2>/dev/null; grep -v -i warp "$OUT/train.log" | tail -15
 # At most 8 files come back: the metrics, config and log as they are, the latents as one tar.
-cp /tmp/runs/$run/metrics.csv "$OUT/metrics.csv" 2>/dev/null
-cp /tmp/runs/$run/config.json "$OUT/config.json" 2>/dev/null
-tar -C /tmp/runs/$run -czf "$OUT/latents.tgz" latents 2>/dev/null
+cp "$runs/$run/metrics.csv" "$OUT/metrics.csv" 2>/dev/null
+cp "$runs/$run/config.json" "$OUT/config.json" 2>/dev/null
+tar -C "$runs/$run" -czf "$OUT/latents.tgz" latents 2>/dev/null
 # The compiled programs, for the next command of the session: unpack into .jaxcache here and
 # carry [".whl", ".jaxcache"] (the working tree travels up to 64 MiB; .whl takes 38).
 tar -C .jaxcache -czf "$OUT/jaxcache.tgz" . 2>/dev/null

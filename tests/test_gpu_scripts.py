@@ -1,0 +1,112 @@
+"""The device scripts of ``experiments/gpu/`` without a GPU: every one parses, and
+``run_learning.sh`` hands the trainer the flags its header promises (a ``--time-limit`` that
+fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``EXTRA``) and brings
+``metrics.csv`` back under ``$OUT``. ``python3`` and ``nvidia-smi`` are stand-ins that record
+what they are asked; only ``python3 -c 'print(…)'`` (the scripts' arithmetic) runs for real.
+
+A device minute lost to a script's own bookkeeping is not recoverable in a session: on
+2026-12-24 a learning command whose trainer limit did not fit the call's ``timeout_s`` was
+killed whole (docs/gpu-notes.md), which is what the ``--time-limit`` test pins down.
+"""
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+GPU = Path(__file__).resolve().parents[1] / "experiments" / "gpu"
+
+FAKE_PYTHON = f"""#!/usr/bin/env bash
+# python3 stand-in: arithmetic runs, the trainer records its arguments and writes metrics.
+if [ "$1" = -c ] && [[ "$2" == print* ]]; then exec {sys.executable} "$@"; fi
+if [ "$1" = -m ] && [ "$2" = hlps_jax.train ]; then
+  shift 2; printf '%s\\n' "$@" > "$FAKE_TRAIN_ARGS"
+  while [ $# -gt 0 ]; do
+    case $1 in --runs-dir) runs=$2 ;; --run) run=$2 ;; esac; shift
+  done
+  mkdir -p "$runs/$run"; echo "env_steps,seed" > "$runs/$run/metrics.csv"; exit 0
+fi
+exit 0
+"""
+
+
+def test_every_gpu_script_parses():
+    scripts = sorted(GPU.glob("*.sh"))
+    assert len(scripts) >= 10
+    for script in scripts:
+        result = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+        assert result.returncode == 0, f"{script.name}: {result.stderr}"
+
+
+@pytest.fixture
+def fake_device(tmp_path):
+    """A repo root with only the three scripts, and stand-ins first on PATH."""
+    root = tmp_path / "repo"
+    (root / "experiments" / "gpu").mkdir(parents=True)
+    for name in ("common.sh", "pack.sh", "run_learning.sh"):
+        shutil.copy(GPU / name, root / "experiments" / "gpu" / name)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "python3").write_text(FAKE_PYTHON)
+    (bin_dir / "nvidia-smi").write_text("#!/usr/bin/env bash\necho 'Fake GPU, 1 MiB, 0'\n")
+    for tool in bin_dir.iterdir():
+        tool.chmod(0o755)
+    return root, bin_dir, tmp_path
+
+
+def run_learning(fake_device, **env_vars):
+    root, bin_dir, tmp_path = fake_device
+    out = tmp_path / "out"
+    args_file = tmp_path / "train_args.txt"
+    env = {
+        "PATH": f"{bin_dir}:{os.environ['PATH']}",
+        "HOME": str(tmp_path),
+        "OUT": str(out),
+        "FAKE_TRAIN_ARGS": str(args_file),
+        "RUNS_DIR": str(tmp_path / "runs"),
+        **env_vars,
+    }
+    result = subprocess.run(
+        ["bash", "experiments/gpu/run_learning.sh"],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    words = args_file.read_text().split("\n")
+    flags = {w: words[i + 1] for i, w in enumerate(words[:-1]) if w.startswith("--")}
+    return flags, out
+
+
+def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
+    flags, out = run_learning(
+        fake_device,
+        BUDGET="300",
+        N="256",
+        UPD="64",
+        TASK="antpush",
+        NOISE="0.1",
+        EXTRA="--hlps.far-cap 2",
+    )
+    # BUDGET minus the seconds spent so far (< 5 here) minus 30 for the copy-out.
+    assert 265 <= int(flags["--time-limit"]) <= 270
+    assert flags["--task"] == "antpush" and flags["--env.xy-noise"] == "0.1"
+    assert flags["--num-envs"] == "256" and flags["--utd"] == "0.25"
+    assert flags["--batch-size"] == "512"  # 128 gradient samples per env step, 4 x fewer updates
+    assert flags["--hlps.encoder-batch"] == "400"
+    assert flags["--learning-starts"] == str(60 * 256)
+    assert flags["--hlps.far-cap"] == "2"
+    assert (out / "command.txt").read_text().startswith("python3 -m hlps_jax.train")
+
+
+def test_run_learning_caps_the_trainer_limit_at_540_s(fake_device):
+    flags, out = run_learning(fake_device)  # BUDGET 590 by default, for timeout_s 600
+    assert flags["--time-limit"] == "540"
+    assert flags["--num-envs"] == "256" and flags["--seeds"] == "10"
+    # The stand-in trainer's metrics came back under $OUT.
+    assert (out / "metrics.csv").read_text().startswith("env_steps")
