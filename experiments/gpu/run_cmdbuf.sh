@@ -1,18 +1,25 @@
 #!/usr/bin/env bash
 # GPU command for XLA's CUDA-graph command buffers (docs/gpu-notes.md plan item 0d): bench_env's
 # step time of N envs (the plain ant beside ${TASKS}) with the command buffers extended to
-# while loops and conditionals (tag cmdbuf-on) and switched off (cmdbuf-off), one after the
-# other in the same command. The env's step is a chain of small launches at N <= 256 (its
+# while loops and conditionals (tag cmdbuf-on), XLA's default set (cmdbuf-default: XLA_FLAGS
+# unset) and switched off (cmdbuf-off), one after the other in the same command. MODES picks
+# some of them (default "default on off"). On 2026-12-24 (H200, N 256) on/off was 2.25 x: XLA's
+# default command buffers already carry most of the gain, so "off" is not the baseline for
+# "on"; the default row, added after that run, is. The env's step is a chain of small launches at N <= 256 (its
 # latency, not its FLOPs, sets the rate there); a command buffer replays such a chain as one
 # CUDA graph. Highest matmul precision (physics). bench_env records XLA_FLAGS in its JSON.
 # Tags are plain words: a file name with '+' or ',' does not come back from $OUT.
-# Usage on the device, from the repo root with .whl carried (timeout_s >= 2 x CMDBUF_TIMEOUT
+# Usage on the device, from the repo root with .whl carried (timeout_s >= 3 x CMDBUF_TIMEOUT
 # + 30): bash experiments/gpu/run_cmdbuf.sh          # N=1,256 by default
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
-for mode in on off; do
-  flags=--xla_gpu_enable_command_buffer=
-  [ "$mode" = on ] && flags+=+WHILE,+CONDITIONAL
+for mode in ${MODES:-default on off}; do
+  case $mode in
+    default) flags= ;;
+    on) flags=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL ;;
+    off) flags=--xla_gpu_enable_command_buffer= ;;
+    *) echo "MODES: unknown mode '$mode' (allowed: default on off)"; exit 2 ;;
+  esac
   XLA_FLAGS="$flags" timeout "$(left "${CMDBUF_TIMEOUT:-130}")" python3 -m experiments.bench_env \
     --tasks "${TASKS:-antpush}" --envs "${N:-1,256}" --steps 20 --repeats 3 \
     --out "$OUT" --tag "cmdbuf-$mode" > "$OUT/cmdbuf-$mode.log" 2>&1
