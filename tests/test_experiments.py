@@ -3,6 +3,7 @@
 
 import csv
 import json
+import platform
 from pathlib import Path
 
 import numpy as np
@@ -329,8 +330,11 @@ def test_cpu_model_reads_the_model_name_and_falls_back(tmp_path):
     info = tmp_path / "cpuinfo"
     info.write_text("processor\t: 0\nvendor_id\t: X\nmodel name\t: Test CPU 9000\n")
     assert benchlib.cpu_model(str(info)) == "Test CPU 9000"
-    missing = benchlib.cpu_model(str(tmp_path / "none"))
-    assert missing and missing != "Test CPU 9000"
+    # No cpuinfo file: platform.processor(), or "unknown" where that is empty.
+    assert benchlib.cpu_model(str(tmp_path / "none")) == (platform.processor() or "unknown")
+    no_name = tmp_path / "no_name"
+    no_name.write_text("processor\t: 0\nmodel name\t:   \n")
+    assert benchlib.cpu_model(str(no_name)) == (platform.processor() or "unknown")
     assert benchlib.environment()["cpu_model"]
 
 
