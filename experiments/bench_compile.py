@@ -18,6 +18,15 @@ difference of qpos after one control step from the same reset state, the physics
     python -m experiments.bench_compile --task pointmaze --runs 3
     python -m experiments.bench_compile --only-rk4               # the RK4 rows alone
     python -m experiments.bench_compile --phases cache           # the cache rows alone
+    python -m experiments.bench_compile --phases flags \
+        --xla-flag-sets "default;--xla_gpu_autotune_level=0"      # XLA flags, cold each
+
+The ``flags`` phase (GPU compile time: XLA's GEMM autotuning runs at every cold compile)
+runs one cold process per entry of ``--xla-flag-sets`` (``;``-separated ``XLA_FLAGS``
+values; ``default`` leaves the environment's ``XLA_FLAGS`` as it is), the first one the
+baseline, each with its own empty cache; the rows give its compile time, process time and
+the run's env steps/s (the trainer's, over the run's one interval) as ratios to the first.
+Flags may change which kernels run, so their metrics are reported, not required equal.
 
 The JSON is rewritten after every phase, so a command cut short keeps the phases it finished.
 The RK4 rows exist for the Ant tasks only (the others have no ``rk4_unroll``).
@@ -38,11 +47,12 @@ from pathlib import Path
 from experiments import benchlib
 
 COMPILED = re.compile(r"compiled in ([0-9.]+) s")
-PHASES = ("cache", "short", "rk4")
+PHASES = ("cache", "short", "rk4", "flags")
 
 
-def train_once(args, cache: Path, runs_dir: Path, name: str) -> dict:
-    """One trainer process; returns its compile time, wall time and final metrics row."""
+def train_once(args, cache: Path, runs_dir: Path, name: str, xla_flags: str | None = None) -> dict:
+    """One trainer process; returns its compile time, wall time and final metrics rows.
+    ``xla_flags``: the process's ``XLA_FLAGS`` (None: this process's environment's)."""
     cmd = [
         sys.executable,
         "-m",
@@ -58,6 +68,8 @@ def train_once(args, cache: Path, runs_dir: Path, name: str) -> dict:
         "--quiet",
     ]  # fmt: skip
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
     t0 = time.perf_counter()
     out = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -69,6 +81,57 @@ def train_once(args, cache: Path, runs_dir: Path, name: str) -> dict:
     with open(runs_dir / name / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     return {"compile_s": float(match.group(1)), "wall_s": wall, "metrics": rows}
+
+
+def flag_set_rows(args, tmp: Path) -> list[dict]:
+    """The ``flags`` phase: one cold trainer process per ``--xla-flag-sets`` entry, the
+    first the baseline. Rows: ``what`` (the flags), compile and process seconds, the run's
+    mean env steps/s, and their ratios to the first row."""
+    rows = []
+    for i, flags in enumerate(parse_flag_sets(args.xla_flag_sets)):
+        res = train_once(
+            args,
+            tmp / f"cache-flags{i}",
+            tmp / "runs",
+            f"flags{i}",
+            None if flags == "default" else flags,
+        )
+        rates = [float(r["env_steps_per_s"]) for r in res["metrics"]]
+        row = {
+            "what": f"XLA_FLAGS {flags}" if flags != "default" else "XLA_FLAGS as set (default)",
+            "xla_flags": flags,
+            "compile_s": res["compile_s"],
+            "wall_s": res["wall_s"],
+            "env_steps_per_s": sum(rates) / len(rates),
+            "success_eval_goal": [float(r["success_eval_goal"]) for r in res["metrics"]],
+        }
+        if rows:
+            base = rows[0]
+            row.update(
+                compile_ratio=row["compile_s"] / base["compile_s"],
+                wall_ratio=row["wall_s"] / base["wall_s"],
+                steps_ratio=row["env_steps_per_s"] / base["env_steps_per_s"],
+            )
+        rows.append(row)
+        print(row, flush=True)
+    return rows
+
+
+def parse_flag_sets(text: str) -> list[str]:
+    """``--xla-flag-sets``: ``;``-separated ``XLA_FLAGS`` values, each ``default`` or
+    ``--xla_…`` words; a ``ValueError`` says what is wrong."""
+    sets = [t.strip() for t in text.split(";")]
+    if len(sets) < 2 or any(not t for t in sets):
+        raise ValueError(
+            f"--xla-flag-sets {text!r}: allowed two or more ';'-separated entries, each "
+            "'default' or XLA flags such as --xla_gpu_autotune_level=0 (the first is the baseline)"
+        )
+    for t in sets:
+        if t != "default" and not all(w.startswith("--xla_") for w in t.split()):
+            raise ValueError(
+                f"--xla-flag-sets entry {t!r}: allowed 'default' or words that start with --xla_"
+            )
+    return sets
 
 
 def short_run_programs(args) -> list[dict]:
@@ -176,11 +239,18 @@ def main(argv=None) -> None:
     parser.add_argument("--tag", default="")
     parser.add_argument(
         "--phases",
-        default=",".join(PHASES),
+        default="cache,short,rk4",
         help="comma list of: cache (cold vs warm processes), short (a run shorter than one "
-        "interval), rk4 (RK4 unrolled vs rolled; Ant tasks only); default all that apply",
+        "interval), rk4 (RK4 unrolled vs rolled; Ant tasks only), flags (a cold process per "
+        "--xla-flag-sets entry); default cache,short,rk4 (those that apply)",
     )
     parser.add_argument("--only-rk4", action="store_true", help="same as --phases rk4")
+    parser.add_argument(
+        "--xla-flag-sets",
+        default="default;--xla_gpu_autotune_level=0",
+        help="the flags phase: ';'-separated XLA_FLAGS values, 'default' for the environment's; "
+        "the first is the baseline",
+    )
     args = parser.parse_args(argv)
     import envs
     from hlps_jax.config import AGENTS
@@ -205,6 +275,11 @@ def main(argv=None) -> None:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.runs < 2 and "cache" in phases:
         parser.error(f"--runs must be >= 2 (one cold, at least one warm), got {args.runs}")
+    if "flags" in phases:
+        try:
+            parse_flag_sets(args.xla_flag_sets)
+        except ValueError as err:
+            parser.error(str(err))
     benchlib.no_compilation_cache()  # after the checks: a refused call changes nothing
 
     rows = []
@@ -247,6 +322,7 @@ def main(argv=None) -> None:
         "rows": rows,
         "short_run": [],
         "rk4_unroll": [],
+        "flag_sets": [],
         "environment": benchlib.environment(),
     }
     path = benchlib.write_json("compile", record, args.out, args.tag)
@@ -256,22 +332,28 @@ def main(argv=None) -> None:
     if "rk4" in phases:
         record["rk4_unroll"] = rk4_programs(args)
         benchlib.write_json("compile", record, args.out, args.tag)
+    if "flags" in phases:
+        with tempfile.TemporaryDirectory() as tmp:
+            record["flag_sets"] = flag_set_rows(args, Path(tmp))
+        benchlib.write_json("compile", record, args.out, args.tag)
     device = record["environment"]["device_kind"]
     print(
         f"\ntrainer compile with XLA's persistent cache: {args.task}, {args.agent}, "
         f"{args.num_envs} envs x {args.seeds} seeds, {args.steps} env steps per process ({device})"
     )
     benchlib.print_table(
-        rows + record["short_run"] + record["rk4_unroll"],
+        rows + record["short_run"] + record["rk4_unroll"] + record["flag_sets"],
         [
             ("what", "run", "s"),
             ("compile_s", "compile s", ".1f"),
             ("compile_ratio", "x baseline", ".2f"),
             ("wall_s", "process s", ".1f"),
-            ("wall_ratio", "x cold", ".2f"),
+            ("wall_ratio", "x first", ".2f"),
             ("cache_files", "cache files", "d"),
             ("cache_mb", "cache MB", ".1f"),
             ("interval_s", "interval run s", ".1f"),
+            ("env_steps_per_s", "env steps/s", ".0f"),
+            ("steps_ratio", "x steps/s", ".2f"),
             ("same_metrics", "same metrics", ""),
             ("one_step_qpos_max_abs_diff", "1-step qpos diff", ".1e"),
         ],

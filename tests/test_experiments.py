@@ -99,7 +99,7 @@ def test_bench_compile_names_bad_phases_and_tasks_without_rk4(capsys):
     from experiments import bench_compile
 
     for argv, msg in [
-        (["--phases", "cache,foo"], "allowed a comma list of cache, short, rk4"),
+        (["--phases", "cache,foo"], "allowed a comma list of cache, short, rk4, flags"),
         (["--task", "point", "--phases", "rk4"], "point has no rk4_unroll; allowed: antmaze"),
         (["--task", "pointmaze", "--only-rk4"], "pointmaze has no rk4_unroll"),
     ]:
@@ -107,6 +107,50 @@ def test_bench_compile_names_bad_phases_and_tasks_without_rk4(capsys):
             bench_compile.main(argv)
         assert err.value.code == 2
         assert msg in capsys.readouterr().err
+
+
+def test_bench_compile_flags_phase_checks_its_sets(capsys):
+    from experiments import bench_compile
+
+    for sets, msg in [
+        ("default", "two or more ';'-separated entries"),
+        ("default;", "two or more ';'-separated entries"),
+        ("default;xla_gpu_autotune_level=0", "words that start with --xla_"),
+    ]:
+        with pytest.raises(SystemExit) as err:
+            bench_compile.main(["--phases", "flags", "--xla-flag-sets", sets])
+        assert err.value.code == 2
+        assert msg in capsys.readouterr().err
+    assert bench_compile.parse_flag_sets(" default ; --xla_a=1 --xla_b=2") == [
+        "default",
+        "--xla_a=1 --xla_b=2",
+    ]
+
+
+def test_bench_compile_flag_rows_are_ratios_to_the_first_set(monkeypatch, tmp_path):
+    """Each set runs in its own process with its own XLA_FLAGS ('default': unchanged) and
+    its own empty cache; the rows' ratios are to the first set."""
+    import argparse
+
+    from experiments import bench_compile
+
+    calls = []
+
+    def fake_train_once(args, cache, runs_dir, name, xla_flags=None):
+        calls.append((cache.name, xla_flags))
+        compile_s, rate = (100.0, 1000.0) if xla_flags is None else (60.0, 900.0)
+        rows = [{"env_steps_per_s": str(rate + d), "success_eval_goal": "0.5"} for d in (-10, 10)]
+        return {"compile_s": compile_s, "wall_s": compile_s + 20.0, "metrics": rows}
+
+    monkeypatch.setattr(bench_compile, "train_once", fake_train_once)
+    args = argparse.Namespace(xla_flag_sets="default;--xla_gpu_autotune_level=0")
+    rows = bench_compile.flag_set_rows(args, tmp_path)
+    assert calls == [("cache-flags0", None), ("cache-flags1", "--xla_gpu_autotune_level=0")]
+    assert rows[0]["env_steps_per_s"] == 1000.0 and "compile_ratio" not in rows[0]
+    assert rows[1]["compile_ratio"] == pytest.approx(0.6)
+    assert rows[1]["wall_ratio"] == pytest.approx(80.0 / 120.0)
+    assert rows[1]["steps_ratio"] == pytest.approx(0.9)
+    assert rows[1]["success_eval_goal"] == [0.5, 0.5]
 
 
 def test_bench_hlps_rejects_bad_rows_before_timing_any(capsys, tmp_path):

@@ -6,11 +6,17 @@
 # so only the cache phase runs here (PHASES=cache,short,rk4 adds bench_compile's in-process rows,
 # several more compiles each: give those a command of their own). The JSON is rewritten
 # after every phase; the log is kept under $OUT.
+# PHASES=flags: one cold process per FLAG_SETS entry (';'-separated XLA_FLAGS, 'default' the
+# baseline; default "default;--xla_gpu_autotune_level=0": XLA's GEMM autotuning runs at every
+# cold compile), compile s, process s and env steps/s as ratios to the first, in one command.
+# At the 10 x 1 024 learning shapes each process takes ~200 s (compile ~150 s, one evaluation
+# ~22 s): N=1024 STEPS=16384 PHASES=flags TAG=autotune with timeout_s >= 430.
 # Usage on the device, from the repo root with .whl carried:  bash experiments/gpu/run_compile.sh
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 timeout "$(left "${COMPILE_TIMEOUT:-540}")" python3 -m experiments.bench_compile \
   --task "${TASK:-antmaze}" --num-envs "${N:-256}" --seeds "${SEEDS:-10}" \
-  --steps "$(( ${N:-256} * 4 ))" --phases "${PHASES:-cache}" --out "$OUT" --tag "${TAG:-gpu}" \
+  --steps "${STEPS:-$(( ${N:-256} * 4 ))}" --phases "${PHASES:-cache}" --out "$OUT" --tag "${TAG:-gpu}" \
+  --xla-flag-sets "${FLAG_SETS:-default;--xla_gpu_autotune_level=0}" \
   > "$OUT/compile.log" 2>&1
 echo "bench_compile rc=$?"; grep -v -i "warp\|deprecat" "$OUT/compile.log" | tail -14
