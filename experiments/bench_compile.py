@@ -48,6 +48,19 @@ from experiments import benchlib
 
 COMPILED = re.compile(r"compiled in ([0-9.]+) s")
 PHASES = ("cache", "short", "rk4", "flags")
+# Set by main() for the flags phase: this process then allocates GPU memory on demand, so the
+# timed trainers it starts get the card (JAX preallocates 75 % of it by default).
+_PARENT_PREALLOCATE_OFF = False
+
+
+def learning_starts(args) -> int | None:
+    """The trainer's ``--learning-starts``: ``args.learning_starts`` if given; else None (the
+    trainer's default, 5 000 for the Ant tasks) unless HLPS needs more at this N (at least
+    one triplet window, 53 × N): then the GPU preset's 60 × N (``run_learning.sh``)."""
+    if getattr(args, "learning_starts", None) is not None:
+        return args.learning_starts
+    n = args.num_envs
+    return 60 * n if 53 * n > 5_000 else None
 
 
 def train_once(args, cache: Path, runs_dir: Path, name: str, xla_flags: str | None = None) -> dict:
@@ -67,7 +80,12 @@ def train_once(args, cache: Path, runs_dir: Path, name: str, xla_flags: str | No
         "--run", name,
         "--quiet",
     ]  # fmt: skip
+    starts = learning_starts(args)
+    if starts is not None:
+        cmd += ["--learning-starts", str(starts)]
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
+    if _PARENT_PREALLOCATE_OFF:
+        env.pop("XLA_PYTHON_CLIENT_PREALLOCATE")  # the child allocates as a learning run does
     if xla_flags is not None:
         env["XLA_FLAGS"] = xla_flags
     t0 = time.perf_counter()
@@ -83,37 +101,46 @@ def train_once(args, cache: Path, runs_dir: Path, name: str, xla_flags: str | No
     return {"compile_s": float(match.group(1)), "wall_s": wall, "metrics": rows}
 
 
-def flag_set_rows(args, tmp: Path) -> list[dict]:
+def flag_set_rows(args, tmp: Path, on_row=None) -> list[dict]:
     """The ``flags`` phase: one cold trainer process per ``--xla-flag-sets`` entry, the
     first the baseline. Rows: ``what`` (the flags), compile and process seconds, the run's
-    mean env steps/s, and their ratios to the first row."""
+    mean env steps/s, and their ratios to the first row; a set whose trainer fails gives a
+    row with its ``error`` and the next set still runs. ``on_row(rows)`` after each row (the
+    JSON is rewritten there, so a command cut off keeps the rows it finished)."""
     rows = []
     for i, flags in enumerate(parse_flag_sets(args.xla_flag_sets)):
-        res = train_once(
-            args,
-            tmp / f"cache-flags{i}",
-            tmp / "runs",
-            f"flags{i}",
-            None if flags == "default" else flags,
-        )
-        rates = [float(r["env_steps_per_s"]) for r in res["metrics"]]
-        row = {
-            "what": f"XLA_FLAGS {flags}" if flags != "default" else "XLA_FLAGS as set (default)",
-            "xla_flags": flags,
-            "compile_s": res["compile_s"],
-            "wall_s": res["wall_s"],
-            "env_steps_per_s": sum(rates) / len(rates),
-            "success_eval_goal": [float(r["success_eval_goal"]) for r in res["metrics"]],
-        }
-        if rows:
-            base = rows[0]
-            row.update(
-                compile_ratio=row["compile_s"] / base["compile_s"],
-                wall_ratio=row["wall_s"] / base["wall_s"],
-                steps_ratio=row["env_steps_per_s"] / base["env_steps_per_s"],
+        what = f"XLA_FLAGS {flags}" if flags != "default" else "XLA_FLAGS as set (default)"
+        try:
+            res = train_once(
+                args,
+                tmp / f"cache-flags{i}",
+                tmp / "runs",
+                f"flags{i}",
+                None if flags == "default" else flags,
             )
+        except RuntimeError as err:
+            row = {"what": what, "xla_flags": flags, "error": str(err)[-1000:]}
+        else:
+            rates = [float(r["env_steps_per_s"]) for r in res["metrics"]]
+            row = {
+                "what": what,
+                "xla_flags": flags,
+                "compile_s": res["compile_s"],
+                "wall_s": res["wall_s"],
+                "env_steps_per_s": sum(rates) / len(rates),
+                "success_eval_goal": [float(r["success_eval_goal"]) for r in res["metrics"]],
+            }
+            base = rows[0] if rows else None
+            if base is not None and "error" not in base:
+                row.update(
+                    compile_ratio=row["compile_s"] / base["compile_s"],
+                    wall_ratio=row["wall_s"] / base["wall_s"],
+                    steps_ratio=row["env_steps_per_s"] / base["env_steps_per_s"],
+                )
         rows.append(row)
         print(row, flush=True)
+        if on_row is not None:
+            on_row(rows)
     return rows
 
 
@@ -246,6 +273,13 @@ def main(argv=None) -> None:
     )
     parser.add_argument("--only-rk4", action="store_true", help="same as --phases rk4")
     parser.add_argument(
+        "--learning-starts",
+        type=int,
+        default=None,
+        help="the trainer's --learning-starts; default its own (5 000 for the Ant tasks), or "
+        "60 x N where HLPS needs more than that (at least 53 x N)",
+    )
+    parser.add_argument(
         "--xla-flag-sets",
         default="default;--xla_gpu_autotune_level=0",
         help="the flags phase: ';'-separated XLA_FLAGS values, 'default' for the environment's; "
@@ -280,7 +314,13 @@ def main(argv=None) -> None:
             parse_flag_sets(args.xla_flag_sets)
         except ValueError as err:
             parser.error(str(err))
+    if args.learning_starts is not None and args.learning_starts < 0:
+        parser.error(f"--learning-starts must be >= 0, got {args.learning_starts}")
     benchlib.no_compilation_cache()  # after the checks: a refused call changes nothing
+    if "flags" in phases and "XLA_PYTHON_CLIENT_PREALLOCATE" not in os.environ:
+        global _PARENT_PREALLOCATE_OFF
+        os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # before JAX starts its backend
+        _PARENT_PREALLOCATE_OFF = True
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -333,9 +373,13 @@ def main(argv=None) -> None:
         record["rk4_unroll"] = rk4_programs(args)
         benchlib.write_json("compile", record, args.out, args.tag)
     if "flags" in phases:
+
+        def keep(rows):
+            record["flag_sets"] = rows
+            benchlib.write_json("compile", record, args.out, args.tag)
+
         with tempfile.TemporaryDirectory() as tmp:
-            record["flag_sets"] = flag_set_rows(args, Path(tmp))
-        benchlib.write_json("compile", record, args.out, args.tag)
+            flag_set_rows(args, Path(tmp), on_row=keep)
     device = record["environment"]["device_kind"]
     print(
         f"\ntrainer compile with XLA's persistent cache: {args.task}, {args.agent}, "
@@ -361,6 +405,9 @@ def main(argv=None) -> None:
     print("wrote", path)
     if not all(r["same_metrics"] for r in rows[1:]):
         sys.exit("the warm run's metrics differ from the cold run's")
+    failed = [r["xla_flags"] for r in record["flag_sets"] if "error" in r]
+    if failed:
+        sys.exit(f"the trainer failed with XLA_FLAGS set(s): {'; '.join(failed)} (see the JSON)")
 
 
 if __name__ == "__main__":

@@ -722,12 +722,14 @@ def make_train(config: TrainConfig, env=None, agent=None):
 
                         stop = bool(multihost_utils.broadcast_one_to_all(np.bool_(stop)))
                     if stop:
-                        last_ckpt = save_unless_saved(state, step, last_ckpt)
+                        # Logged before the checkpoint's save, which can take seconds (10
+                        # seeds' buffers): a command killed during it still shows why it stopped.
                         log(
                             f"time limit {limit:g} s: stopped at env step {step * n_envs} of "
                             f"{total * n_envs} (the next interval would end at "
                             f"{t0 - t_call + predicted:.0f} s); run the same command to resume"
                         )
+                        last_ckpt = save_unless_saved(state, step, last_ckpt)
                         train.stopped_early = True
                         break
                 state, sums = interval(state, n)

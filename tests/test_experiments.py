@@ -109,47 +109,82 @@ def test_bench_compile_names_bad_phases_and_tasks_without_rk4(capsys):
         assert msg in capsys.readouterr().err
 
 
-def test_bench_compile_flags_phase_checks_its_sets(capsys):
+def test_bench_compile_flags_phase_checks_its_sets(capsys, monkeypatch, tmp_path):
+    """Bad sets exit 2 naming what is allowed, before any trainer starts or a JSON is written."""
     from experiments import bench_compile
 
+    def no_trainer(*args, **kwargs):
+        raise AssertionError("a trainer started for a refused command")
+
+    monkeypatch.setattr(bench_compile, "train_once", no_trainer)
     for sets, msg in [
         ("default", "two or more ';'-separated entries"),
         ("default;", "two or more ';'-separated entries"),
         ("default;xla_gpu_autotune_level=0", "words that start with --xla_"),
     ]:
+        argv = ["--phases", "flags", f"--xla-flag-sets={sets}", "--out", str(tmp_path)]
         with pytest.raises(SystemExit) as err:
-            bench_compile.main(["--phases", "flags", "--xla-flag-sets", sets])
+            bench_compile.main(argv)
         assert err.value.code == 2
         assert msg in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
     assert bench_compile.parse_flag_sets(" default ; --xla_a=1 --xla_b=2") == [
         "default",
         "--xla_a=1 --xla_b=2",
     ]
 
 
-def test_bench_compile_flag_rows_are_ratios_to_the_first_set(monkeypatch, tmp_path):
-    """Each set runs in its own process with its own XLA_FLAGS ('default': unchanged) and
-    its own empty cache; the rows' ratios are to the first set."""
+def test_bench_compile_learning_starts_fit_hlps_at_large_n():
+    """The trainer refuses HLPS learning starts below one triplet window (53 x N): the
+    default 5 000 stays where it fits, 60 x N (the GPU preset) where it does not."""
     import argparse
 
     from experiments import bench_compile
 
-    calls = []
+    def starts(n, given=None):
+        return bench_compile.learning_starts(argparse.Namespace(num_envs=n, learning_starts=given))
+
+    assert starts(16) is None and starts(94) is None
+    assert starts(95) == 60 * 95 and starts(1024) == 61_440
+    assert starts(1024, given=0) == 0
+
+
+def test_bench_compile_flag_rows_are_ratios_to_the_first_set(monkeypatch, tmp_path):
+    """Each set runs in its own process with its own XLA_FLAGS ('default': unchanged) and
+    its own empty cache; ratios are to the first set (not the previous one); a set whose
+    trainer fails gives an error row and the next set still runs; each row is handed on."""
+    import argparse
+
+    from experiments import bench_compile
+
+    calls, seen = [], []
+    results = {None: (100.0, 1000.0), "--xla_a=1": (60.0, 900.0), "--xla_c=1": (50.0, 1200.0)}
 
     def fake_train_once(args, cache, runs_dir, name, xla_flags=None):
         calls.append((cache.name, xla_flags))
-        compile_s, rate = (100.0, 1000.0) if xla_flags is None else (60.0, 900.0)
+        if xla_flags == "--xla_b=1":
+            raise RuntimeError("trainer failed (1): bad flag")
+        compile_s, rate = results[xla_flags]
         rows = [{"env_steps_per_s": str(rate + d), "success_eval_goal": "0.5"} for d in (-10, 10)]
         return {"compile_s": compile_s, "wall_s": compile_s + 20.0, "metrics": rows}
 
     monkeypatch.setattr(bench_compile, "train_once", fake_train_once)
-    args = argparse.Namespace(xla_flag_sets="default;--xla_gpu_autotune_level=0")
-    rows = bench_compile.flag_set_rows(args, tmp_path)
-    assert calls == [("cache-flags0", None), ("cache-flags1", "--xla_gpu_autotune_level=0")]
+    args = argparse.Namespace(xla_flag_sets="default;--xla_a=1;--xla_b=1;--xla_c=1")
+    rows = bench_compile.flag_set_rows(args, tmp_path, on_row=lambda r: seen.append(len(r)))
+    assert calls == [
+        ("cache-flags0", None),
+        ("cache-flags1", "--xla_a=1"),
+        ("cache-flags2", "--xla_b=1"),
+        ("cache-flags3", "--xla_c=1"),
+    ]
+    assert seen == [1, 2, 3, 4]
     assert rows[0]["env_steps_per_s"] == 1000.0 and "compile_ratio" not in rows[0]
     assert rows[1]["compile_ratio"] == pytest.approx(0.6)
     assert rows[1]["wall_ratio"] == pytest.approx(80.0 / 120.0)
     assert rows[1]["steps_ratio"] == pytest.approx(0.9)
+    assert "bad flag" in rows[2]["error"] and "compile_s" not in rows[2]
+    assert rows[3]["compile_ratio"] == pytest.approx(0.5)  # to the first, not to 60 s
+    assert rows[3]["steps_ratio"] == pytest.approx(1.2)
     assert rows[1]["success_eval_goal"] == [0.5, 0.5]
 
 

@@ -1,8 +1,10 @@
 """The device scripts of ``experiments/gpu/`` without a GPU: every one parses, and
 ``run_learning.sh`` hands the trainer the flags its header promises (a ``--time-limit`` that
-fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``EXTRA``) and brings
-``metrics.csv`` back under ``$OUT``. ``python3`` and ``nvidia-smi`` are stand-ins that record
-what they are asked; only ``python3 -c 'print(…)'`` (the scripts' arithmetic) runs for real.
+fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``EXTRA``), refuses a
+``BUDGET`` without room, starts from a clean run directory (``RESUME=1`` keeps it) and
+brings ``metrics.csv`` back under ``$OUT``, also while the trainer still runs. ``python3``
+and ``nvidia-smi`` are stand-ins that record what they are asked; only ``python3 -c
+'print(…)'`` (the scripts' arithmetic) runs for real.
 
 A device minute lost to a script's own bookkeeping is not recoverable in a session: on
 2026-12-24 a learning command whose trainer limit did not fit the call's ``timeout_s`` was
@@ -11,6 +13,7 @@ killed whole (docs/gpu-notes.md), which is what the ``--time-limit`` test pins d
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -27,7 +30,10 @@ if [ "$1" = -m ] && [ "$2" = hlps_jax.train ]; then
   while [ $# -gt 0 ]; do
     case $1 in --runs-dir) runs=$2 ;; --run) run=$2 ;; esac; shift
   done
-  mkdir -p "$runs/$run"; echo "env_steps,seed" > "$runs/$run/metrics.csv"; exit 0
+  [ -e "$runs/$run/left_over" ] && echo "found an earlier command's run" >> "$FAKE_TRAIN_ARGS"
+  mkdir -p "$runs/$run"; echo "env_steps,seed" > "$runs/$run/metrics.csv"
+  # FAKE_TRAIN_SLEEP: stay running, so only the background copier can bring metrics back.
+  sleep "${{FAKE_TRAIN_SLEEP:-0}}"; touch "$FAKE_TRAIN_ARGS.done"; exit 0
 fi
 exit 0
 """
@@ -57,7 +63,7 @@ def fake_device(tmp_path):
     return root, bin_dir, tmp_path
 
 
-def run_learning(fake_device, **env_vars):
+def run_learning(fake_device, expect_rc=0, **env_vars):
     root, bin_dir, tmp_path = fake_device
     out = tmp_path / "out"
     args_file = tmp_path / "train_args.txt"
@@ -69,17 +75,31 @@ def run_learning(fake_device, **env_vars):
         "RUNS_DIR": str(tmp_path / "runs"),
         **env_vars,
     }
-    result = subprocess.run(
+    # Its own process group, killed at the end: nothing the script starts outlives the test.
+    proc = subprocess.Popen(
         ["bash", "experiments/gpu/run_learning.sh"],
         cwd=root,
         env=env,
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
         text=True,
-        timeout=60,
+        start_new_session=True,
     )
-    assert result.returncode == 0, result.stdout + result.stderr
-    words = args_file.read_text().split("\n")
+    try:
+        output, _ = proc.communicate(timeout=60)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    if expect_rc != 0:
+        assert proc.returncode == expect_rc, output
+        return output, out
+    assert proc.returncode == 0, output
+    text = args_file.read_text()
+    words = text.split("\n")
     flags = {w: words[i + 1] for i, w in enumerate(words[:-1]) if w.startswith("--")}
+    flags["_text"] = text
     return flags, out
 
 
@@ -93,8 +113,9 @@ def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
         NOISE="0.1",
         EXTRA="--hlps.far-cap 2",
     )
-    # BUDGET minus the seconds spent so far (< 5 here) minus 30 for the copy-out.
-    assert 265 <= int(flags["--time-limit"]) <= 270
+    # BUDGET minus the seconds spent so far (< 5 here) minus 40 for the trainer's start,
+    # its stop-time checkpoint and the copy-out.
+    assert 255 <= int(flags["--time-limit"]) <= 260
     assert flags["--task"] == "antpush" and flags["--env.xy-noise"] == "0.1"
     assert flags["--num-envs"] == "256" and flags["--utd"] == "0.25"
     assert flags["--batch-size"] == "512"  # 128 gradient samples per env step, 4 x fewer updates
@@ -110,3 +131,46 @@ def test_run_learning_caps_the_trainer_limit_at_540_s(fake_device):
     assert flags["--num-envs"] == "256" and flags["--seeds"] == "10"
     # The stand-in trainer's metrics came back under $OUT.
     assert (out / "metrics.csv").read_text().startswith("env_steps")
+
+
+def test_run_learning_copies_metrics_out_while_the_trainer_runs(fake_device):
+    """The background copier: with the trainer still running (the stand-in sleeps) and the
+    script's final copy not yet reached, metrics.csv is already under $OUT."""
+    import threading
+    import time
+
+    root, bin_dir, tmp_path = fake_device
+    out = tmp_path / "out"
+    seen = []
+
+    def watch():
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not seen:
+            running = not (tmp_path / "train_args.txt.done").exists()
+            if running and (out / "metrics.csv").exists():
+                seen.append((out / "metrics.csv").read_text())
+            time.sleep(0.1)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    run_learning(fake_device, COPY_EVERY="1", FAKE_TRAIN_SLEEP="4")
+    watcher.join()
+    # Seen while the stand-in trainer still ran, so the copier (every 1 s) brought it.
+    assert seen and seen[0].startswith("env_steps")
+    assert (tmp_path / "train_args.txt.done").exists()
+    assert not (out / ".metrics.tmp").exists()
+
+
+def test_run_learning_refuses_a_budget_without_room_and_clears_old_runs(fake_device):
+    output, out = run_learning(fake_device, expect_rc=2, BUDGET="90")
+    assert "BUDGET=90 leaves a --time-limit of" in output and ">= 60 s" in output
+    assert not (out / "command.txt").exists()  # refused before the trainer's command
+    _, _, tmp_path = fake_device
+    old = tmp_path / "runs" / "antmaze_hlps_gpu"
+    old.mkdir(parents=True)
+    (old / "left_over").write_text("")
+    flags, _ = run_learning(fake_device)
+    assert "found an earlier command's run" not in flags["_text"]
+    (old / "left_over").write_text("")
+    flags, _ = run_learning(fake_device, RESUME="1")
+    assert "found an earlier command's run" in flags["_text"]

@@ -13,15 +13,18 @@
 # + 30): bash experiments/gpu/run_cmdbuf.sh          # N=1,256 by default
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
-for mode in ${MODES:-default on off}; do
+modes=${MODES:-default on off}
+for mode in $modes; do  # every mode checked before the first one runs
+  case $mode in default|on|off) ;; *) echo "MODES: unknown mode '$mode' (allowed: default on off)"; exit 2 ;; esac
+done
+for mode in $modes; do
   case $mode in
     default) flags= ;;
     on) flags=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL ;;
     off) flags=--xla_gpu_enable_command_buffer= ;;
-    *) echo "MODES: unknown mode '$mode' (allowed: default on off)"; exit 2 ;;
   esac
   XLA_FLAGS="$flags" timeout "$(left "${CMDBUF_TIMEOUT:-130}")" python3 -m experiments.bench_env \
     --tasks "${TASKS:-antpush}" --envs "${N:-1,256}" --steps 20 --repeats 3 \
     --out "$OUT" --tag "cmdbuf-$mode" > "$OUT/cmdbuf-$mode.log" 2>&1
-  echo "bench_env $flags rc=$?"; grep -v -i "warp\|deprecat" "$OUT/cmdbuf-$mode.log" | tail -6
+  echo "bench_env cmdbuf-$mode (XLA_FLAGS='$flags') rc=$?"; grep -v -i "warp\|deprecat" "$OUT/cmdbuf-$mode.log" | tail -6
 done

@@ -19,21 +19,33 @@
 # BUDGET (seconds for the whole command, setup and copy-out included) must stay below the run
 # tool's timeout_s: pass timeout_s 600 (the cap) with the default BUDGET=590, or BUDGET =
 # timeout_s - 10. On 2026-12-24 a call with timeout_s 570 (BUDGET then 540, the trainer's own
-# limit 540 s from its start, plus ~25 s of setup) was killed whole, and nothing came back.
+# limit a fixed 540 s) was killed whole, and nothing came back.
 BUDGET=${BUDGET:-590}
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64} EVAL=${EVAL:-50000}
 # Whole evaluation intervals (else the trainer also compiles its partial-interval program).
 STEPS=${STEPS:-$(python3 -c "print(12 * max(1, round($EVAL / $N)) * $N)")}
-# RUNS_DIR: where the trainer writes its run (checkpoints stay there; default /tmp/runs).
+# RUNS_DIR: where the trainer writes its run (checkpoints stay there; default /tmp/runs). A
+# result counts only if one command trains it, so a run left by an earlier command of a warm
+# machine is removed first (RESUME=1 keeps it and the trainer resumes it).
 run=${TASK}_hlps_gpu runs=${RUNS_DIR:-/tmp/runs}
+[ "${RESUME:-0}" = 1 ] || rm -rf "${runs:?}/$run"
+# The trainer's --time-limit counts from inside train() (after imports and env setup) and
+# excludes the checkpoint it saves when it stops early (2026-12-24: a 10-seed Push run was
+# killed in that save): 40 s of BUDGET are kept for those and the copy-out, at most 540 s.
+limit=${TIME_LIMIT:-$((BUDGET - SECONDS - 40))}
+[ -n "${TIME_LIMIT:-}" ] || [ "$limit" -le 540 ] || limit=540
+if [ "$limit" -lt 60 ]; then
+  echo "BUDGET=$BUDGET leaves a --time-limit of $limit s; allowed: a BUDGET that leaves >= 60 s"
+  exit 2
+fi
 args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
       --steps "$STEPS" --eval-every "$EVAL"
       --utd "$(python3 -c "print($UPD / $N)")" --batch-size "$((128 * N / UPD))"
       --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
       --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir "$runs" --run "$run" --quiet
-      --time-limit "${TIME_LIMIT:-$(tl=$((BUDGET - SECONDS - 30)); echo $((tl < 540 ? tl : 540)))}" --devices "${DEVICES:-1}")
+      --time-limit "$limit" --devices "${DEVICES:-1}")
 if [ "${LR_SCALE:-1}" != 1 ]; then
   lr() { python3 -c "print($1 * ${LR_SCALE})"; }
   args+=(--hlps.low.actor-lr "$(lr 2e-4)" --hlps.low.critic-lr "$(lr 2e-4)"
@@ -45,12 +57,17 @@ echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
 echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
 # --time-limit ends the run at the last interval boundary that fits (its evaluation done);
 # the timeout is only a guard (#8 lost its 300 k interval to a bare timeout).
-# metrics.csv is copied out every 15 s, so a command cut off by the tool still brings back the
-# evaluations it finished.
-( while sleep 15; do cp -f "$runs/$run/metrics.csv" "$OUT/metrics.csv"; done ) > /dev/null 2>&1 &
+# metrics.csv is copied out every COPY_EVERY (15) s, through a temporary file so a kill
+# mid-copy leaves the last whole copy, so a command cut off by the tool still brings back
+# the evaluations it finished. The copier ends with this script.
+( while kill -0 $$ 2>/dev/null; do
+    sleep "${COPY_EVERY:-15}"
+    cp -f "$runs/$run/metrics.csv" "$OUT/.metrics.tmp" && mv -f "$OUT/.metrics.tmp" "$OUT/metrics.csv"
+  done ) > /dev/null 2>&1 &
 copier=$!
 timeout "${TRAIN_TIMEOUT:-$(left 565)}" python3 -m hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
-echo "train rc=$?"; kill "$copier" 2>/dev/null; grep -v -i warp "$OUT/train.log" | tail -15
+echo "train rc=$?"; kill "$copier" 2>/dev/null; wait "$copier" 2>/dev/null
+rm -f "$OUT/.metrics.tmp"; grep -v -i warp "$OUT/train.log" | tail -15
 # At most 8 files come back: the metrics, config and log as they are, the latents as one tar.
 cp "$runs/$run/metrics.csv" "$OUT/metrics.csv" 2>/dev/null
 cp "$runs/$run/config.json" "$OUT/config.json" 2>/dev/null
