@@ -55,12 +55,18 @@ _PARENT_PREALLOCATE_OFF = False
 
 def learning_starts(args) -> int | None:
     """The trainer's ``--learning-starts``: ``args.learning_starts`` if given; else None (the
-    trainer's default, 5 000 for the Ant tasks) unless HLPS needs more at this N (at least
-    one triplet window, 53 × N): then the GPU preset's 60 × N (``run_learning.sh``)."""
+    task's preset, 5 000 for most Ant tasks) unless a hierarchical agent needs more at this N
+    (the config's check: one triplet window, 53 × N by default): then the GPU preset's 60 × N
+    (``run_learning.sh``), or the window itself if that is longer."""
     if getattr(args, "learning_starts", None) is not None:
         return args.learning_starts
-    n = args.num_envs
-    return 60 * n if 53 * n > 5_000 else None
+    from hlps_jax.config import HIERARCHICAL, preset
+
+    cfg, n = preset(args.task, args.agent), args.num_envs
+    if cfg.agent not in HIERARCHICAL:
+        return None
+    span = cfg.hlps.triplet_window + 1
+    return max(60, span) * n if cfg.learning_starts < span * n else None
 
 
 def train_once(args, cache: Path, runs_dir: Path, name: str, xla_flags: str | None = None) -> dict:

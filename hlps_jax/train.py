@@ -796,8 +796,8 @@ def _run_dir(config: TrainConfig, name: str) -> Path:
 
 
 def check_init_from(config: TrainConfig):
-    """``(source config, latest step)`` of ``config.init_from``, or a ``ValueError`` saying
-    what is missing."""
+    """``(source config, latest step, its checkpoints directory)`` of ``config.init_from``,
+    or a ``ValueError`` saying what is missing."""
     source = _run_dir(config, config.init_from)
     if not (source / "config.json").exists():
         raise ValueError(
@@ -812,7 +812,7 @@ def check_init_from(config: TrainConfig):
     step = latest_step(source / "checkpoints")
     if step is None:
         raise ValueError(f"init_from {config.init_from!r}: no checkpoint in {source}")
-    return src_cfg, step
+    return src_cfg, step, source / "checkpoints"
 
 
 def transfer(programs: Programs, state: TrainState, config: TrainConfig) -> TrainState:
@@ -824,9 +824,8 @@ def transfer(programs: Programs, state: TrainState, config: TrainConfig) -> Trai
     Raises ``ValueError`` when the source is missing, is not an HLPS run, or its networks do
     not fit (another robot, latent size or hidden sizes).
     """
-    src_cfg, step = check_init_from(config)
+    src_cfg, step, source = check_init_from(config)
     src = Programs(src_cfg)
-    source = _run_dir(config, config.init_from) / "checkpoints"
     with Checkpointer(source, create=False) as ckpt:
         restored, _ = ckpt.restore(jax.eval_shape(src.init, jax.random.PRNGKey(0)), step)
     old = restored.seeds.agent

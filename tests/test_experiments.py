@@ -141,12 +141,16 @@ def test_bench_compile_learning_starts_fit_hlps_at_large_n():
 
     from experiments import bench_compile
 
-    def starts(n, given=None):
-        return bench_compile.learning_starts(argparse.Namespace(num_envs=n, learning_starts=given))
+    def starts(n, given=None, task="antmaze", agent="hlps"):
+        ns = argparse.Namespace(task=task, agent=agent, num_envs=n, learning_starts=given)
+        return bench_compile.learning_starts(ns)
 
-    assert starts(16) is None and starts(94) is None
+    assert starts(16) is None and starts(94) is None  # 53 x 94 = 4 982 <= 5 000
     assert starts(95) == 60 * 95 and starts(1024) == 61_440
     assert starts(1024, given=0) == 0
+    assert starts(1024, agent="sac") is None  # no triplet window to fill
+    # antfourrooms' preset starts at 10 000 env steps: enough up to N 188
+    assert starts(188, task="antfourrooms") is None and starts(189, task="antfourrooms") == 60 * 189
 
 
 def test_bench_compile_flag_rows_are_ratios_to_the_first_set(monkeypatch, tmp_path):

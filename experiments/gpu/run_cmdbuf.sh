@@ -3,11 +3,11 @@
 # step time of N envs (the plain ant beside ${TASKS}) with the command buffers extended to
 # while loops and conditionals (tag cmdbuf-on), XLA's default set (cmdbuf-default: XLA_FLAGS
 # unset) and switched off (cmdbuf-off), one after the other in the same command. MODES picks
-# some of them (default "default on off"). On 2026-12-24 (H200, N 256) on/off was 2.25 x: XLA's
-# default command buffers already carry most of the gain, so "off" is not the baseline for
-# "on"; the default row, added after that run, is. The env's step is a chain of small launches at N <= 256 (its
-# latency, not its FLOPs, sets the rate there); a command buffer replays such a chain as one
-# CUDA graph. Highest matmul precision (physics). bench_env records XLA_FLAGS in its JSON.
+# some of them (default "default on off"). On 2026-12-24 (H200, N 256) on/off was 2.25 x, and
+# "off" drops XLA's default buffers too, so it is not the baseline for "on"; the default
+# row, added after that run, is. The env's step is a chain of small launches at N <= 256
+# (its latency, not its FLOPs, sets the rate there); a command buffer replays such a chain
+# as one CUDA graph. Highest matmul precision (physics). bench_env records XLA_FLAGS in its JSON.
 # Tags are plain words: a file name with '+' or ',' does not come back from $OUT.
 # Usage on the device, from the repo root with .whl carried (timeout_s >= 3 x CMDBUF_TIMEOUT
 # + 30): bash experiments/gpu/run_cmdbuf.sh          # N=1,256 by default
