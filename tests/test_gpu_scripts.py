@@ -162,6 +162,9 @@ def test_run_learning_copies_metrics_out_while_the_trainer_runs(fake_device):
 
 
 def test_run_learning_refuses_a_budget_without_room_and_clears_old_runs(fake_device):
+    for name, value in (("N", "0"), ("UPD", "x"), ("EVAL", "-5")):
+        output, _ = run_learning(fake_device, expect_rc=2, **{name: value})
+        assert f"{name}={value}: allowed a whole number >= 1" in output
     output, out = run_learning(fake_device, expect_rc=2, BUDGET="90")
     assert "BUDGET=90 leaves a --time-limit of" in output and ">= 60 s" in output
     assert not (out / "command.txt").exists()  # refused before the trainer's command

@@ -24,6 +24,9 @@ BUDGET=${BUDGET:-590}
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64} EVAL=${EVAL:-50000}
+for name in N UPD EVAL; do  # whole numbers >= 1, before any arithmetic divides by them
+  [[ "${!name}" =~ ^[1-9][0-9]*$ ]] || { echo "$name=${!name}: allowed a whole number >= 1"; exit 2; }
+done
 # Whole evaluation intervals (else the trainer also compiles its partial-interval program).
 STEPS=${STEPS:-$(python3 -c "print(12 * max(1, round($EVAL / $N)) * $N)")}
 # RUNS_DIR: where the trainer writes its run (checkpoints stay there; default /tmp/runs). A
