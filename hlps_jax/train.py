@@ -729,7 +729,13 @@ def make_train(config: TrainConfig, env=None, agent=None):
                             f"{total * n_envs} (the next interval would end at "
                             f"{t0 - t_call + predicted:.0f} s); run the same command to resume"
                         )
-                        last_ckpt = save_unless_saved(state, step, last_ckpt)
+                        t_save = time.perf_counter()
+                        if save_unless_saved(state, step, last_ckpt) != last_ckpt:
+                            last_ckpt = step
+                            log(
+                                f"checkpoint at env step {step * n_envs} saved in "
+                                f"{time.perf_counter() - t_save:.1f} s"
+                            )
                         train.stopped_early = True
                         break
                 state, sums = interval(state, n)

@@ -181,10 +181,27 @@ def test_time_limit_stops_at_an_interval_boundary_with_a_checkpoint_and_resumes(
     assert [r["env_steps"] for r in rows] == [2000, 2000]
     assert any("time limit" in line and "stopped at env step 2000 of 4000" in line for line in logs)
     assert checkpoint.latest_step(tmp_path / "t" / "checkpoints") == 500
+    assert not any("saved in" in line for line in logs)  # the interval's checkpoint is it
     resumed, rows = fn(run_dir=tmp_path / "t", log=lambda *_: None)
     assert not fn.stopped_early
     assert [r["env_steps"] for r in rows] == [4000, 4000]
     assert leaves_equal(resumed, point_run["state"])
+
+
+def test_time_limit_stop_saves_a_checkpoint_between_scheduled_ones_and_logs_its_seconds(
+    tmp_path,
+):
+    """With checkpoints every 1 000 intervals (the GPU scripts' setting) the only checkpoint
+    of a time-limited run is the one its stop saves; the log says how long that save took
+    (on the device it is the one cost of the stop that was not measured)."""
+    cfg = point_config(checkpoint_every=1000)
+    fn, logs = train.make_train(cfg, CountingPoint(**cfg.env.options("point"))), []
+    fn(run_dir=tmp_path / "c", time_limit=1e-6, log=logs.append)
+    assert fn.stopped_early
+    assert checkpoint.latest_step(tmp_path / "c" / "checkpoints") == 500
+    saved = [line for line in logs if "saved in" in line]
+    assert len(saved) == 1 and saved[0].startswith("checkpoint at env step 2000 saved in ")
+    assert float(saved[0].split("saved in ")[1].rstrip(" s")) >= 0.0
 
 
 def test_stop_when_ends_the_run_after_the_interval_it_accepts_and_resumes(point_run, tmp_path):
