@@ -15,9 +15,14 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   an affine map of the position (no collapse);
 - ``subgoal_gap``: the median ‖z − g‖ between the latent and the subgoal in force.
 
+``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
+``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
+evaluations, z over time with the subgoals as stars and the x, y path as an inset.
+
 Usage::
 
-    python -m experiments.latent_stats results/.../latents.tgz --goal 0,8 --out stats.json
+    python -m experiments.latent_stats results/.../latents.tgz --goal 0,8 --out stats.json \
+        --plot results/.../latents.png --name "antpush · dense-n1024-upd1024"
 """
 
 from __future__ import annotations
@@ -92,11 +97,39 @@ def stats(arrays: dict[str, np.ndarray], goal: np.ndarray | None) -> dict[str, f
     return row
 
 
+def episode_rows(loaded, name: str) -> list[dict]:
+    """``figures.plot_latents``'s rows (``latents.csv`` columns) from :func:`load`'s output:
+    per evaluation and seed, the first eval-goal episode, one row per step."""
+    rows = []
+    for steps, seed, arrays in loaded:
+        z, g, xy = arrays["z"][:, 0], arrays["subgoal"][:, 0], arrays["xy"][:, 0]
+        for t in range(z.shape[0]):
+            rows.append(
+                {
+                    "task": name,
+                    "variant": "eval goal",
+                    "method": "hlps",
+                    "env_steps": steps,
+                    "seed": seed,
+                    "t": t,
+                    "z0": float(z[t, 0]),
+                    "z1": float(z[t, 1]),
+                    "g0": float(g[t, 0]),
+                    "g1": float(g[t, 1]),
+                    "x": float(xy[t, 0]),
+                    "y": float(xy[t, 1]),
+                }
+            )
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("source", type=Path, help="a latents directory or a latents.tgz")
     parser.add_argument("--goal", default=None, help="the fixed eval goal x,y, e.g. 0,8")
     parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
+    parser.add_argument("--plot", type=Path, default=None, help="write the latent figure here")
+    parser.add_argument("--name", default=None, help="the figure's run name (default: source)")
     args = parser.parse_args(argv)
     if not args.source.exists():
         print(f"error: {args.source} does not exist (a latents directory or .tgz)", file=sys.stderr)
@@ -111,9 +144,10 @@ def main(argv=None) -> int:
             print(f"error: --goal {args.goal!r} must be two numbers x,y", file=sys.stderr)
             return 2
     try:
+        loaded = load(args.source)
         rows = [
             {"env_steps": steps, "seed": seed, **stats(arrays, goal)}
-            for steps, seed, arrays in load(args.source)
+            for steps, seed, arrays in loaded
         ]
     except (OSError, EOFError, tarfile.TarError, KeyError, ValueError) as err:
         print(
@@ -138,6 +172,11 @@ def main(argv=None) -> int:
         args.out.write_text(
             json.dumps({"source": str(args.source), "goal": args.goal, "rows": rows}, indent=1)
         )
+    if args.plot is not None:
+        from experiments.figures import plot_latents
+
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_latents(episode_rows(loaded, args.name or args.source.name), args.plot)
     return 0
 
 

@@ -77,3 +77,32 @@ def test_bad_input_is_an_error(tmp_path, capsys):
     np.savez(tmp_path / "step000000001_seed0.npz", z=np.zeros((2, 2, 2)))  # no xy
     assert latent_stats.main([str(tmp_path)]) == 2
     assert "with z, subgoal and xy" in capsys.readouterr().err
+
+
+def test_plot_draws_the_lowest_seeds_first_eval_goal_episode(tmp_path, monkeypatch):
+    """--plot hands figures.plot_latents one row per step of episode 0 of every saved
+    evaluation and seed (it picks the lowest seed itself) and writes the PNG."""
+    from experiments import figures
+
+    d = tmp_path / "latents"
+    d.mkdir()
+    for step, seed in [(100, 1), (100, 0), (200, 0)]:
+        np.savez(d / f"step{step:09d}_seed{seed}.npz", **synthetic())
+    seen = {}
+    real = figures.plot_latents
+
+    def spy(rows, path):
+        seen["rows"] = rows
+        return real(rows, path)
+
+    monkeypatch.setattr(figures, "plot_latents", spy)
+    png = tmp_path / "fig" / "latents.png"
+    assert latent_stats.main([str(d), "--plot", str(png), "--name", "antpush"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = seen["rows"]
+    assert len(rows) == 3 * T and {r["task"] for r in rows} == {"antpush"}
+    first = [r for r in rows if (r["env_steps"], r["seed"]) == (200, 0)]
+    ref = synthetic()
+    assert [r["x"] for r in first] == pytest.approx(ref["xy"][:, 0, 0])
+    assert [r["z1"] for r in first] == pytest.approx(ref["z"][:, 0, 1])
+    assert [r["g0"] for r in first] == pytest.approx(ref["subgoal"][:, 0, 0])
