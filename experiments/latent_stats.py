@@ -13,7 +13,13 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
 - ``z_span``: the extent of the online latents z along each axis;
 - ``r2_x`` / ``r2_y``: R² of a linear fit of each latent axis on (x, y), 1 = the latent is
   an affine map of the position (no collapse);
-- ``subgoal_gap``: the median ‖z − g‖ between the latent and the subgoal in force.
+- ``subgoal_gap``: the median ‖z − g‖ between the latent and the subgoal in force;
+- per segment of ``--k`` steps (50, the paper's k; segments start at t = 0, k, 2k, …):
+  ``subgoal_asked``, the median ‖g − z‖ at the segment's start (how far the high level asks
+  the low level to go), ``segment_travel``, the median ‖z_end − z_start‖ (how far the latent
+  moved by the segment's last step), and ``segment_progress``, the median of how much closer
+  to g the segment ended (asked minus ‖g − z_end‖; ≤ 0: no progress). Subgoals out of reach
+  show as ``subgoal_asked`` ≫ ``segment_travel``.
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -72,8 +78,9 @@ def r2_on_xy(z: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.where(total > 1e-12, 1.0 - resid / np.maximum(total, 1e-12), 0.0)
 
 
-def stats(arrays: dict[str, np.ndarray], goal: np.ndarray | None) -> dict[str, float]:
-    """Diagnostics of one evaluation: ``z``, ``subgoal``, ``xy`` are ``[T, 2E, 2]``."""
+def stats(arrays: dict[str, np.ndarray], goal: np.ndarray | None, k: int = 50) -> dict[str, float]:
+    """Diagnostics of one evaluation: ``z``, ``subgoal``, ``xy`` are ``[T, 2E, 2]``; ``k``
+    the segment length (T ≥ k)."""
     z, g, xy = arrays["z"], arrays["subgoal"], arrays["xy"]
     if z.ndim != 3 or z.shape[-1] != 2 or g.shape != z.shape or xy.shape != z.shape:
         raise ValueError(
@@ -92,6 +99,13 @@ def stats(arrays: dict[str, np.ndarray], goal: np.ndarray | None) -> dict[str, f
         "r2_y": float(r2[1]),
         "subgoal_gap": float(np.median(np.linalg.norm(z - g, axis=-1))),
     }
+    starts = np.arange(0, z.shape[0] - k + 1, k)  # whole segments only
+    if len(starts):
+        z0, z1, g0 = z[starts], z[starts + k - 1], g[starts]  # [S, 2E, 2]
+        asked = np.linalg.norm(g0 - z0, axis=-1)
+        row["subgoal_asked"] = float(np.median(asked))
+        row["segment_travel"] = float(np.median(np.linalg.norm(z1 - z0, axis=-1)))
+        row["segment_progress"] = float(np.median(asked - np.linalg.norm(g0 - z1, axis=-1)))
     if goal is not None:
         row["closest_goal"] = float(np.linalg.norm(xy[:, :e] - goal, axis=-1).min())
     return row
@@ -128,11 +142,15 @@ def main(argv=None) -> int:
     parser.add_argument("source", type=Path, help="a latents directory or a latents.tgz")
     parser.add_argument("--goal", default=None, help="the fixed eval goal x,y, e.g. 0,8")
     parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
+    parser.add_argument("--k", type=int, default=50, help="segment length (the paper's k)")
     parser.add_argument("--plot", type=Path, default=None, help="write the latent figure here")
     parser.add_argument("--name", default=None, help="the figure's run name (default: source)")
     args = parser.parse_args(argv)
     if not args.source.exists():
         print(f"error: {args.source} does not exist (a latents directory or .tgz)", file=sys.stderr)
+        return 2
+    if args.k < 1:
+        print(f"error: --k {args.k} must be >= 1 (the segment length)", file=sys.stderr)
         return 2
     goal = None
     if args.goal is not None:
@@ -146,7 +164,7 @@ def main(argv=None) -> int:
     try:
         loaded = load(args.source)
         rows = [
-            {"env_steps": steps, "seed": seed, **stats(arrays, goal)}
+            {"env_steps": steps, "seed": seed, **stats(arrays, goal, args.k)}
             for steps, seed, arrays in loaded
         ]
     except (OSError, EOFError, tarfile.TarError, KeyError, ValueError) as err:

@@ -65,6 +65,8 @@ def test_bad_input_is_an_error(tmp_path, capsys):
     for goal in ("1", "1,2,3", "nan,0"):
         assert latent_stats.main([str(tmp_path), "--goal", goal]) == 2
         assert "two numbers" in capsys.readouterr().err
+    assert latent_stats.main([str(tmp_path), "--k", "0"]) == 2
+    assert "--k 0 must be >= 1" in capsys.readouterr().err
     assert latent_stats.main([str(tmp_path)]) == 2  # no npz
     assert "no step" in capsys.readouterr().err
     (tmp_path / "broken.tgz").write_bytes(b"not a tar archive")
@@ -106,3 +108,18 @@ def test_plot_draws_the_lowest_seeds_first_eval_goal_episode(tmp_path, monkeypat
     assert [r["x"] for r in first] == pytest.approx(ref["xy"][:, 0, 0])
     assert [r["z1"] for r in first] == pytest.approx(ref["z"][:, 0, 1])
     assert [r["g0"] for r in first] == pytest.approx(ref["subgoal"][:, 0, 0])
+
+
+def test_segments_compare_the_asked_subgoal_with_the_latents_travel():
+    """Segments of k = 3 steps (starts 0 and 3): every subgoal is (3, 4) from z, 5 asked; over
+    a segment's 2 steps episode 0's z moves (2, 0), episode 2's (4, -12), the others none."""
+    row = latent_stats.stats(synthetic(), goal=None, k=3)
+    assert row["subgoal_asked"] == pytest.approx(5.0)
+    assert row["segment_travel"] == pytest.approx(1.0)  # median of 0, 0, 2, 12.6 (twice)
+    moving = {name: a[:, [0, 2]] for name, a in synthetic().items()}  # the two walkers
+    row = latent_stats.stats(moving, goal=None, k=3)
+    travel = [2.0, np.hypot(4.0, 12.0)]
+    progress = [5.0 - np.hypot(1.0, 4.0), 5.0 - np.hypot(1.0, 16.0)]
+    assert row["segment_travel"] == pytest.approx(np.mean(travel))
+    assert row["segment_progress"] == pytest.approx(np.mean(progress))
+    assert "subgoal_asked" not in latent_stats.stats(synthetic(), goal=None, k=T + 1)
