@@ -306,11 +306,13 @@ def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
         xy = np.array([[_float(r["x"]), _float(r["y"])] for r in pts])
         colour = plt.cm.coolwarm_r(np.linspace(0, 1, len(z)))  # red (start) → blue (end)
         ax.scatter(z[:, 0], z[:, 1], c=colour, s=6)
-        ax.scatter(*np.unique(g, axis=0).T, marker="*", s=90, c="gold", edgecolors="k")
+        # above the x–y inset (an inset axes draws at zorder 5), which may cover a corner
+        ax.scatter(*np.unique(g, axis=0).T, marker="*", s=90, c="gold", edgecolors="k", zorder=6)
         ax.set_title(f"{stage:,} env steps", fontsize=9)
         ax.set_xlabel("z₁")
         ax.set_ylabel("z₂")
         inset = ax.inset_axes([0.68, 0.68, 0.3, 0.3])
+        inset.patch.set_alpha(0.6)  # the latent points behind it stay visible
         inset.scatter(xy[:, 0], xy[:, 1], c=colour, s=2)
         inset.set_xticks([])
         inset.set_yticks([])

@@ -14,12 +14,15 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
 - ``r2_x`` / ``r2_y``: R² of a linear fit of each latent axis on (x, y), 1 = the latent is
   an affine map of the position (no collapse);
 - ``subgoal_gap``: the median ‖z − g‖ between the latent and the subgoal in force;
-- per segment of ``--k`` steps (50, the paper's k; segments start at t = 0, k, 2k, …):
-  ``subgoal_asked``, the median ‖g − z‖ at the segment's start (how far the high level asks
-  the low level to go), ``segment_travel``, the median ‖z_end − z_start‖ (how far the latent
-  moved by the segment's last step), and ``segment_progress``, the median of how much closer
-  to g the segment ended (asked minus ‖g − z_end‖; ≤ 0: no progress). Subgoals out of reach
-  show as ``subgoal_asked`` ≫ ``segment_travel``.
+- per segment of ``--k`` steps (50, the paper's k) after the first (step ``t`` of the arrays
+  is the state after env step t, so segment j ≥ 1 starts from index jk − 1, where its
+  subgoal was set, and ends at jk + k − 1; the first starts from the reset, which is not
+  saved): ``subgoal_asked``, the median ‖g − z‖ at the segment's start (how far the high
+  level asks the low level to go), ``segment_travel``, the median ‖z_end − z_start‖ (how far
+  the latent moved in the segment's k steps), ``segment_walk``, the same for the torso x, y
+  (how far the ant moved), and ``segment_progress``, the median of how much closer to g the
+  segment ended (asked minus ‖g − z_end‖; ≤ 0: no progress). Subgoals out of reach show as
+  ``subgoal_asked`` ≫ ``segment_travel``.
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -78,9 +81,20 @@ def r2_on_xy(z: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.where(total > 1e-12, 1.0 - resid / np.maximum(total, 1e-12), 0.0)
 
 
-def stats(arrays: dict[str, np.ndarray], goal: np.ndarray | None, k: int = 50) -> dict[str, float]:
+class EpisodesTooShort(ValueError):
+    """The episodes hold no whole segment after the first for this ``k``."""
+
+    def __init__(self, k: int, steps: int):
+        super().__init__(f"k = {k} needs at least {2 * k} steps, got {steps}")
+        self.k, self.steps = k, steps
+
+
+def stats(
+    arrays: dict[str, np.ndarray], goal: np.ndarray | None, k: int | None = None
+) -> dict[str, float]:
     """Diagnostics of one evaluation: ``z``, ``subgoal``, ``xy`` are ``[T, 2E, 2]``; ``k``
-    the segment length (T ≥ k)."""
+    the segment length for the per-segment rows (T ≥ 2k: one whole segment after the first;
+    None: no segment rows)."""
     z, g, xy = arrays["z"], arrays["subgoal"], arrays["xy"]
     if z.ndim != 3 or z.shape[-1] != 2 or g.shape != z.shape or xy.shape != z.shape:
         raise ValueError(
@@ -99,12 +113,16 @@ def stats(arrays: dict[str, np.ndarray], goal: np.ndarray | None, k: int = 50) -
         "r2_y": float(r2[1]),
         "subgoal_gap": float(np.median(np.linalg.norm(z - g, axis=-1))),
     }
-    starts = np.arange(0, z.shape[0] - k + 1, k)  # whole segments only
-    if len(starts):
-        z0, z1, g0 = z[starts], z[starts + k - 1], g[starts]  # [S, 2E, 2]
+    if k is not None:
+        ends = np.arange(2 * k - 1, z.shape[0], k)  # jk + k - 1 for whole segments j >= 1
+        if not len(ends):
+            raise EpisodesTooShort(k, z.shape[0])
+        starts = ends - k  # jk - 1: the state where segment j's subgoal g[jk] was set
+        z0, z1, g0 = z[starts], z[ends], g[starts + 1]  # [S, 2E, 2]
         asked = np.linalg.norm(g0 - z0, axis=-1)
         row["subgoal_asked"] = float(np.median(asked))
         row["segment_travel"] = float(np.median(np.linalg.norm(z1 - z0, axis=-1)))
+        row["segment_walk"] = float(np.median(np.linalg.norm(xy[ends] - xy[starts], axis=-1)))
         row["segment_progress"] = float(np.median(asked - np.linalg.norm(g0 - z1, axis=-1)))
     if goal is not None:
         row["closest_goal"] = float(np.linalg.norm(xy[:, :e] - goal, axis=-1).min())
@@ -167,6 +185,13 @@ def main(argv=None) -> int:
             {"env_steps": steps, "seed": seed, **stats(arrays, goal, args.k)}
             for steps, seed, arrays in loaded
         ]
+    except EpisodesTooShort as err:
+        print(
+            f"error: --k {args.k} needs episodes of at least {2 * args.k} steps (one whole "
+            f"segment after the first); {args.source} has {err.steps}",
+            file=sys.stderr,
+        )
+        return 2
     except (OSError, EOFError, tarfile.TarError, KeyError, ValueError) as err:
         print(
             f"error: {args.source}: not readable latents ({err}); allowed: a latents directory "

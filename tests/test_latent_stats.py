@@ -53,7 +53,7 @@ def test_reads_a_directory_and_a_tgz_alike(tmp_path, capsys):
         tar.add(d, arcname="latents")
     for source in (d, tmp_path / "latents.tgz"):
         out = tmp_path / f"{source.name}.json"
-        assert latent_stats.main([str(source), "--goal", "3,0", "--out", str(out)]) == 0
+        assert latent_stats.main([str(source), "--goal", "3,0", "--out", str(out), "--k", "3"]) == 0
         rows = json.loads(out.read_text())["rows"]
         assert [(r["env_steps"], r["seed"]) for r in rows] == [(100, 0), (100, 1), (200, 0)]
         assert rows[2]["walk_random"] == pytest.approx(10.0)
@@ -67,6 +67,13 @@ def test_bad_input_is_an_error(tmp_path, capsys):
         assert "two numbers" in capsys.readouterr().err
     assert latent_stats.main([str(tmp_path), "--k", "0"]) == 2
     assert "--k 0 must be >= 1" in capsys.readouterr().err
+    short = tmp_path.parent / f"{tmp_path.name}-short"  # not under tmp_path: rglob
+    short.mkdir()
+    np.savez(short / "step000000100_seed0.npz", **synthetic())  # T = 6
+    assert latent_stats.main([str(short)]) == 2  # the default k = 50
+    assert "--k 50 needs episodes of at least 100 steps" in capsys.readouterr().err
+    assert latent_stats.main([str(short), "--k", "3"]) == 0
+    capsys.readouterr()
     assert latent_stats.main([str(tmp_path)]) == 2  # no npz
     assert "no step" in capsys.readouterr().err
     (tmp_path / "broken.tgz").write_bytes(b"not a tar archive")
@@ -88,38 +95,63 @@ def test_plot_draws_the_lowest_seeds_first_eval_goal_episode(tmp_path, monkeypat
 
     d = tmp_path / "latents"
     d.mkdir()
+
+    def tagged(step, seed):  # each file's arrays its own
+        return {k: v + 10 * seed + step / 100 for k, v in synthetic().items()}
+
     for step, seed in [(100, 1), (100, 0), (200, 0)]:
-        np.savez(d / f"step{step:09d}_seed{seed}.npz", **synthetic())
+        np.savez(d / f"step{step:09d}_seed{seed}.npz", **tagged(step, seed))
     seen = {}
     real = figures.plot_latents
 
     def spy(rows, path):
-        seen["rows"] = rows
-        return real(rows, path)
+        seen["rows"], seen["fig"] = rows, real(rows, path)
+        return seen["fig"]
 
     monkeypatch.setattr(figures, "plot_latents", spy)
     png = tmp_path / "fig" / "latents.png"
-    assert latent_stats.main([str(d), "--plot", str(png), "--name", "antpush"]) == 0
+    assert latent_stats.main([str(d), "--k", "3", "--plot", str(png), "--name", "antpush"]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = seen["rows"]
     assert len(rows) == 3 * T and {r["task"] for r in rows} == {"antpush"}
-    first = [r for r in rows if (r["env_steps"], r["seed"]) == (200, 0)]
-    ref = synthetic()
-    assert [r["x"] for r in first] == pytest.approx(ref["xy"][:, 0, 0])
-    assert [r["z1"] for r in first] == pytest.approx(ref["z"][:, 0, 1])
-    assert [r["g0"] for r in first] == pytest.approx(ref["subgoal"][:, 0, 0])
+    for step, seed in [(100, 1), (100, 0), (200, 0)]:
+        mine = [r for r in rows if (r["env_steps"], r["seed"]) == (step, seed)]
+        ref = tagged(step, seed)
+        assert [r["t"] for r in mine] == list(range(T))
+        assert [r["x"] for r in mine] == pytest.approx(ref["xy"][:, 0, 0])
+        assert [r["z1"] for r in mine] == pytest.approx(ref["z"][:, 0, 1])
+        assert [r["g0"] for r in mine] == pytest.approx(ref["subgoal"][:, 0, 0])
+    assert "seed 0" in seen["fig"]._suptitle.get_text()
+
+
+def segments():
+    """T = 6, k = 2, one episode of each kind. Episode 0's latent runs (t², 0) (index t: after
+    step t), episode 1's (0, −t); x, y is half the latent. Segment j ≥ 1 (steps 2j..2j+1)
+    holds g = z[2j − 1] + (3, 4) in episode 0 and z[2j − 1] + (0, 10) in episode 1; segment 0
+    holds (100, 100), which no whole segment after the first may read."""
+    t = np.arange(6.0)
+    z = np.zeros((6, 2, 2))
+    z[:, 0, 0] = t**2
+    z[:, 1, 1] = -t
+    g = np.full((6, 2, 2), 100.0)
+    for j in (1, 2):
+        g[2 * j : 2 * j + 2, 0] = z[2 * j - 1, 0] + [3.0, 4.0]
+        g[2 * j : 2 * j + 2, 1] = z[2 * j - 1, 1] + [0.0, 10.0]
+    return {"z": z, "subgoal": g, "xy": 0.5 * z}
 
 
 def test_segments_compare_the_asked_subgoal_with_the_latents_travel():
-    """Segments of k = 3 steps (starts 0 and 3): every subgoal is (3, 4) from z, 5 asked; over
-    a segment's 2 steps episode 0's z moves (2, 0), episode 2's (4, -12), the others none."""
-    row = latent_stats.stats(synthetic(), goal=None, k=3)
-    assert row["subgoal_asked"] == pytest.approx(5.0)
-    assert row["segment_travel"] == pytest.approx(1.0)  # median of 0, 0, 2, 12.6 (twice)
-    moving = {name: a[:, [0, 2]] for name, a in synthetic().items()}  # the two walkers
-    row = latent_stats.stats(moving, goal=None, k=3)
-    travel = [2.0, np.hypot(4.0, 12.0)]
-    progress = [5.0 - np.hypot(1.0, 4.0), 5.0 - np.hypot(1.0, 16.0)]
-    assert row["segment_travel"] == pytest.approx(np.mean(travel))
-    assert row["segment_progress"] == pytest.approx(np.mean(progress))
-    assert "subgoal_asked" not in latent_stats.stats(synthetic(), goal=None, k=T + 1)
+    """Segments 1 and 2 start at indices 1, 3 and end at 3, 5. Episode 0 is asked 5 and its
+    latent moves 8 then 16 along x, ending 1.40 and 8.60 farther from g; episode 1 is asked 10
+    and moves 2 twice, ending 2 farther each time."""
+    row = latent_stats.stats(segments(), goal=None, k=2)
+    assert row["subgoal_asked"] == pytest.approx(7.5)  # median of 5, 5, 10, 10
+    assert row["segment_travel"] == pytest.approx(5.0)  # of 8, 16, 2, 2
+    assert row["segment_walk"] == pytest.approx(2.5)  # half of it
+    assert row["segment_progress"] == pytest.approx(-2.0)  # of 5 - √41, 5 - √185, -2, -2
+    only_first = {name: a[:, :1].repeat(2, axis=1) for name, a in segments().items()}
+    row = latent_stats.stats(only_first, goal=None, k=2)
+    assert row["segment_progress"] == pytest.approx(0.5 * ((5 - 41**0.5) + (5 - 185**0.5)))
+    assert "subgoal_asked" not in latent_stats.stats(segments(), goal=None)
+    with pytest.raises(ValueError, match="needs at least 8 steps"):
+        latent_stats.stats(segments(), goal=None, k=4)
