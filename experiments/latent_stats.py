@@ -132,27 +132,15 @@ def stats(
 def episode_rows(loaded, name: str) -> list[dict]:
     """``figures.plot_latents``'s rows (``latents.csv`` columns) from :func:`load`'s output:
     per evaluation and seed, the first eval-goal episode, one row per step."""
-    rows = []
-    for steps, seed, arrays in loaded:
-        z, g, xy = arrays["z"][:, 0], arrays["subgoal"][:, 0], arrays["xy"][:, 0]
-        for t in range(z.shape[0]):
-            rows.append(
-                {
-                    "task": name,
-                    "variant": "eval goal",
-                    "method": "hlps",
-                    "env_steps": steps,
-                    "seed": seed,
-                    "t": t,
-                    "z0": float(z[t, 0]),
-                    "z1": float(z[t, 1]),
-                    "g0": float(g[t, 0]),
-                    "g1": float(g[t, 1]),
-                    "x": float(xy[t, 0]),
-                    "y": float(xy[t, 1]),
-                }
-            )
-    return rows
+    from experiments.paper import Run
+    from experiments.paper import episode_rows as rows_of
+
+    run = Run("latents", name, "eval goal", "hlps", {})
+    return [
+        row
+        for steps, seed, a in loaded
+        for row in rows_of(run, steps, seed, a["z"], a["subgoal"], a["xy"])
+    ]
 
 
 def main(argv=None) -> int:

@@ -197,27 +197,32 @@ def latent_rows(run: Run, directory: Path) -> list[dict]:
         m = re.fullmatch(r"step(\d+)_seed(\d+)\.npz", path.name)  # not a leftover .tmp.npz
         if not m:
             continue
-        step, seed = m[1], m[2]
         with np.load(path) as data:
-            z, g, xy = data["z"][:, 0], data["subgoal"][:, 0], data["xy"][:, 0]
-        for t in range(z.shape[0]):
-            out.append(
-                {
-                    "task": run.task,
-                    "variant": run.variant,
-                    "method": run.method,
-                    "env_steps": int(step),
-                    "seed": int(seed),
-                    "t": t,
-                    "z0": float(z[t, 0]),
-                    "z1": float(z[t, 1]),
-                    "g0": float(g[t, 0]),
-                    "g1": float(g[t, 1]),
-                    "x": float(xy[t, 0]),
-                    "y": float(xy[t, 1]),
-                }
-            )
+            out += episode_rows(run, int(m[1]), int(m[2]), data["z"], data["subgoal"], data["xy"])
     return out
+
+
+def episode_rows(run: Run, env_steps: int, seed: int, z, subgoal, xy) -> list[dict]:
+    """``latents.csv``'s rows of one saved evaluation's first episode (an eval-goal one):
+    ``z``, ``subgoal``, ``xy`` ``[T, episodes, 2]``, one row per step."""
+    z, g, xy = z[:, 0], subgoal[:, 0], xy[:, 0]
+    return [
+        {
+            "task": run.task,
+            "variant": run.variant,
+            "method": run.method,
+            "env_steps": env_steps,
+            "seed": seed,
+            "t": t,
+            "z0": float(z[t, 0]),
+            "z1": float(z[t, 1]),
+            "g0": float(g[t, 0]),
+            "g1": float(g[t, 1]),
+            "x": float(xy[t, 0]),
+            "y": float(xy[t, 1]),
+        }
+        for t in range(z.shape[0])
+    ]
 
 
 def _last_env_steps(run_dir: Path) -> int:
