@@ -86,7 +86,7 @@ class EpisodesTooShort(ValueError):
 
     def __init__(self, k: int, steps: int):
         super().__init__(f"k = {k} needs at least {2 * k} steps, got {steps}")
-        self.k, self.steps = k, steps
+        self.steps = steps
 
 
 def stats(
@@ -198,16 +198,23 @@ def main(argv=None) -> int:
                 f"{row[k]:>12}" if isinstance(row[k], int) else f"{row[k]:>12.2f}" for k in keys
             )
         )
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(
-            json.dumps({"source": str(args.source), "goal": args.goal, "rows": rows}, indent=1)
-        )
-    if args.plot is not None:
-        from experiments.figures import plot_latents
+    try:
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(
+                json.dumps({"source": str(args.source), "goal": args.goal, "rows": rows}, indent=1)
+            )
+        if args.plot is not None:
+            from experiments.figures import plot_latents
 
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
-        plot_latents(episode_rows(loaded, args.name or args.source.name), args.plot)
+            args.plot.parent.mkdir(parents=True, exist_ok=True)
+            plot_latents(episode_rows(loaded, args.name or args.source.name), args.plot)
+    except OSError as err:
+        print(
+            f"error: cannot write the output ({err}); allowed: a writable --out/--plot path",
+            file=sys.stderr,
+        )
+        return 2
     return 0
 
 

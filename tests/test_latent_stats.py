@@ -73,7 +73,10 @@ def test_bad_input_is_an_error(tmp_path, capsys):
     assert latent_stats.main([str(short)]) == 2  # the default k = 50
     assert "--k 50 needs episodes of at least 100 steps" in capsys.readouterr().err
     assert latent_stats.main([str(short), "--k", "3"]) == 0
-    capsys.readouterr()
+    (short / "file").write_text("")  # a file where a directory is needed
+    for flag in ("--out", "--plot"):
+        assert latent_stats.main([str(short), "--k", "3", flag, str(short / "file" / "x")]) == 2
+        assert "cannot write the output" in capsys.readouterr().err
     assert latent_stats.main([str(tmp_path)]) == 2  # no npz
     assert "no step" in capsys.readouterr().err
     (tmp_path / "broken.tgz").write_bytes(b"not a tar archive")
