@@ -20,7 +20,7 @@ from envs.maze_env import AntMazeEnv
 from envs.point import PointEnv
 from envs.pointmaze import PointMazeEnv
 from envs.tasks import TASKS
-from envs.wrappers import RevealXY, VmapAutoReset
+from envs.wrappers import RevealXY, VmapAutoReset, stagger_episodes
 
 __all__ = [
     "AntMazeEnv",
@@ -33,6 +33,7 @@ __all__ = [
     "make",
     "names",
     "render",
+    "stagger_episodes",
 ]
 
 _PHYSICS_FIELDS = tuple(f.name for f in dataclasses.fields(Physics))

@@ -75,6 +75,37 @@ class VmapAutoReset(Wrapper):
         return stepped.replace(pipeline_state=pipeline_state, obs=obs, info=new_info)
 
 
+def stagger_episodes(
+    state: State, key: jax.Array, episode_length: int, multiple: int = 1
+) -> State:
+    """``state [N]`` with each env's step counter ``info["t"]`` set to its own uniform draw
+    from ``0, multiple, 2·multiple, … , episode_length − multiple``, so that the first
+    episodes end at spread-out steps and the envs' episodes are out of phase from then on.
+
+    For N envs reset together (:meth:`VmapAutoReset.reset`): without it every env is at the
+    same step of its episode until the first time limit, which at N = 1 024 and 500-step
+    episodes is 512 k env steps. Only the first episode of each env is shortened (it keeps
+    its start and goal and ends after ``episode_length − t`` steps); ``key`` is used for
+    nothing else. ``multiple``: the phases' grid, e.g. HLPS's segment length k, whose
+    segments must start at the same step in all envs of a seed; it must divide
+    ``episode_length``. Raises ``ValueError`` for a state without a ``[N]`` integer counter
+    ``"t"`` or a grid that does not fit.
+    """
+    t = state.info.get("t")
+    if t is None or t.ndim != 1 or not jnp.issubdtype(t.dtype, jnp.integer):
+        raise ValueError(
+            "stagger_episodes needs the state of N envs with an integer step counter "
+            f"info['t'] of shape [N], got {None if t is None else (t.shape, t.dtype)}; "
+            "allowed: the envs of this package, reset through VmapAutoReset"
+        )
+    if episode_length < 1 or multiple < 1 or episode_length % multiple:
+        raise ValueError(
+            f"episode_length {episode_length} with multiple {multiple}; allowed: integers "
+            ">= 1, multiple a divisor of episode_length"
+        )
+    phase = jax.random.randint(key, t.shape, 0, episode_length // multiple, dtype=t.dtype)
+    return state.replace(info={**state.info, "t": phase * multiple})
+
 class RevealXY(Wrapper):
     """Writes the robot's true x, y into ``obs[..., :2]``, which the ``image=True`` variants
     zero, on every state the env returns (``reset``, ``reset_eval``, ``reset_to``, ``step``).

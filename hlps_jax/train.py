@@ -62,6 +62,7 @@ from hlps_jax.config import (
 from hlps_jax.control import branch
 
 EVAL_SALT = 0x0E7A1
+STAGGER_SALT = 0x57A6
 STEP_COUNTERS = ("update_steps", "updates", "episodes", "return_sum", "success_sum")
 
 
@@ -86,14 +87,28 @@ class TrainState(struct.PyTreeNode):
     seeds: SeedState  # leaves [S, ...]
 
 
+def stagger_grid(config: TrainConfig) -> int:
+    """The steps between ``stagger_resets``' start phases: the segment length k for the
+    hierarchical agents (all envs of a seed start their segments together, and the high
+    level writes one column of N segments at a time), else 1."""
+    return config.hlps.k if config.agent in HIERARCHICAL else 1
+
+
 def make_agent(config: TrainConfig, env) -> FlatAgent | HLPSAgent:
     """The configured agent for ``env``; ``ValueError`` if HLPS's segments do not fit in an
-    episode (every triplet would cross an episode end and the objective would vanish)."""
+    episode (every triplet would cross an episode end and the objective would vanish), or
+    if ``stagger_resets`` cannot keep its segments in step (k must divide the episode)."""
     if config.agent in HIERARCHICAL:
         if config.hlps.k >= env.episode_length:
             raise ValueError(
                 f"hlps.k {config.hlps.k} is not shorter than the episode ({env.episode_length} "
                 f"steps); allowed: hlps.k < {env.episode_length}"
+            )
+        if config.stagger_resets and env.episode_length % config.hlps.k:
+            raise ValueError(
+                f"stagger_resets with hlps.k {config.hlps.k} and {env.episode_length}-step "
+                "episodes: the envs' segments would fall out of step; allowed: an hlps.k that "
+                f"divides {env.episode_length}, or stagger_resets false"
             )
         hlps = config.hlps
         if reveals_xy(config):
@@ -314,6 +329,13 @@ class Programs:
         k_agent, k_env, k_run = jax.random.split(key, 3)
         agent_state = self.agent.create(k_agent, self.env)
         env_state = self.wrapped.reset(jax.random.split(k_env, n))
+        if cfg.stagger_resets:  # its own key: the unstaggered streams stay as they were
+            from envs import stagger_episodes
+
+            k_stagger = jax.random.fold_in(k_env, STAGGER_SALT)
+            env_state = stagger_episodes(
+                env_state, k_stagger, self.env.episode_length, stagger_grid(cfg)
+            )
         carry = self.agent.init_carry(agent_state, env_state)
         _, example, _ = self.agent.observe(
             agent_state, carry, env_state, self._zero_action(), env_state
