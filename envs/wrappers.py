@@ -75,9 +75,7 @@ class VmapAutoReset(Wrapper):
         return stepped.replace(pipeline_state=pipeline_state, obs=obs, info=new_info)
 
 
-def stagger_episodes(
-    state: State, key: jax.Array, episode_length: int, multiple: int = 1
-) -> State:
+def stagger_episodes(state: State, key: jax.Array, episode_length: int, multiple: int = 1) -> State:
     """``state [N]`` with each env's step counter ``info["t"]`` set to its own uniform draw
     from ``0, multiple, 2·multiple, … , episode_length − multiple``, so that the first
     episodes end at spread-out steps and the envs' episodes are out of phase from then on.
@@ -105,6 +103,7 @@ def stagger_episodes(
         )
     phase = jax.random.randint(key, t.shape, 0, episode_length // multiple, dtype=t.dtype)
     return state.replace(info={**state.info, "t": phase * multiple})
+
 
 class RevealXY(Wrapper):
     """Writes the robot's true x, y into ``obs[..., :2]``, which the ``image=True`` variants

@@ -116,12 +116,15 @@ class TrainConfig:
     rows) over the rest (:func:`mesh_shape`; ``num_envs`` must split). Per-seed
     results are those of a one-device run up to float tolerance; not part of a run's
     identity either (a run resumes on any number of devices).
-    ``stagger_resets``: start each env's first episode at a uniform random step of its time
-    limit (:func:`envs.stagger_episodes`), so the N envs of a seed are out of phase from the
-    start instead of all at the same step of their episode until the first time limit (at N
-    1 024 and 500-step episodes, 512 k env steps per seed: no training episode ends before,
-    and the buffer holds one phase of the episode at a time). Off by default, as in the
-    runs so far; only the first episodes are shorter. Part of a run's identity.
+    ``stagger_resets``: set each env's step counter to a uniform random phase of its time
+    limit before training (:func:`envs.stagger_episodes`; multiples of k for the
+    hierarchical agents, so k must divide the episode length), so the first episodes end at
+    spread-out steps. Without it the N envs of a seed reach every time limit together (at N
+    1 024 and 500-step episodes the first is 512 k env steps per seed away) and stay in
+    lockstep for the whole run; with it they fall out of step over the first episode. Only
+    the first episode of each env is shorter, and those shortened episodes count in
+    ``train_return``/``train_success`` (and HESS's success rate). Off by default, as in the
+    runs so far. Part of a run's identity.
     ``distributed``: start JAX's distributed runtime first (``jax.distributed.initialize``;
     coordinator ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID``, or a
     cluster JAX detects, e.g. SLURM), so that ``devices="all"`` spans every host; process 0

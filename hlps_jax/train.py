@@ -87,28 +87,21 @@ class TrainState(struct.PyTreeNode):
     seeds: SeedState  # leaves [S, ...]
 
 
-def stagger_grid(config: TrainConfig) -> int:
-    """The steps between ``stagger_resets``' start phases: the segment length k for the
-    hierarchical agents (all envs of a seed start their segments together, and the high
+def stagger_grid(agent) -> int:
+    """The steps between ``stagger_resets``' start phases: the segment length k of a
+    hierarchical agent (all envs of a seed start their segments together, and the high
     level writes one column of N segments at a time), else 1."""
-    return config.hlps.k if config.agent in HIERARCHICAL else 1
+    return agent.config.k if isinstance(agent, HLPSAgent) else 1
 
 
 def make_agent(config: TrainConfig, env) -> FlatAgent | HLPSAgent:
     """The configured agent for ``env``; ``ValueError`` if HLPS's segments do not fit in an
-    episode (every triplet would cross an episode end and the objective would vanish), or
-    if ``stagger_resets`` cannot keep its segments in step (k must divide the episode)."""
+    episode (every triplet would cross an episode end and the objective would vanish)."""
     if config.agent in HIERARCHICAL:
         if config.hlps.k >= env.episode_length:
             raise ValueError(
                 f"hlps.k {config.hlps.k} is not shorter than the episode ({env.episode_length} "
                 f"steps); allowed: hlps.k < {env.episode_length}"
-            )
-        if config.stagger_resets and env.episode_length % config.hlps.k:
-            raise ValueError(
-                f"stagger_resets with hlps.k {config.hlps.k} and {env.episode_length}-step "
-                "episodes: the envs' segments would fall out of step; allowed: an hlps.k that "
-                f"divides {env.episode_length}, or stagger_resets false"
             )
         hlps = config.hlps
         if reveals_xy(config):
@@ -161,6 +154,13 @@ class Programs:
         self.env = env if env is not None else make_env(config)
         self.agent = agent if agent is not None else make_agent(config, self.env)
         self.wrapped = envs.VmapAutoReset(self.env)
+        grid, limit = stagger_grid(self.agent), self.env.episode_length
+        if config.stagger_resets and limit % grid:
+            raise ValueError(
+                f"stagger_resets with hlps.k {grid} and {limit}-step episodes: the envs' "
+                f"segments would fall out of step; allowed: an hlps.k that divides {limit}, "
+                "or stagger_resets false"
+            )
         # Envs whose programs need XLA options on the CPU (the 7-DOF arms) say so.
         opts = getattr(self.env, "cpu_compiler_options", None)
         opts = opts if jax.default_backend() == "cpu" else None
@@ -332,9 +332,9 @@ class Programs:
         if cfg.stagger_resets:  # its own key: the unstaggered streams stay as they were
             from envs import stagger_episodes
 
-            k_stagger = jax.random.fold_in(k_env, STAGGER_SALT)
+            k_stagger = jax.random.fold_in(key, STAGGER_SALT)  # `key` is split 3 ways only
             env_state = stagger_episodes(
-                env_state, k_stagger, self.env.episode_length, stagger_grid(cfg)
+                env_state, k_stagger, self.env.episode_length, stagger_grid(self.agent)
             )
         carry = self.agent.init_carry(agent_state, env_state)
         _, example, _ = self.agent.observe(

@@ -580,16 +580,17 @@ def test_evaluate_refuses_the_mujoco_renderer_for_a_task_without_a_model(
     assert "checkpoint at" not in captured.out  # refused before the evaluation ran
 
 
-def test_stagger_resets_spreads_the_first_episodes_and_leaves_the_rest_of_the_start():
+def test_stagger_resets_spreads_the_first_episodes_and_leaves_the_rest_of_the_start(point_run):
     """``stagger_resets``: every env of every seed starts at its own step of the time limit;
     everything else in the initial state is the unstaggered run's (its own key)."""
     key = jax.random.PRNGKey(3)
-    plain = train.Programs(point_config(num_envs=8)).init(key)
-    programs = train.Programs(point_config(num_envs=8, stagger_resets=True))
+    plain = point_run["train"].programs.init(key)  # compiled by the session's run
+    cfg = point_config(stagger_resets=True)
+    programs = train.Programs(cfg, CountingPoint(**cfg.env.options("point")))  # same options
     staggered, limit = programs.init(key), programs.env.episode_length
     t = np.asarray(staggered.seeds.env_state.info["t"])  # [seeds, envs]
-    assert t.shape == (2, 8) and t.min() >= 0 and t.max() < limit
-    assert len(set(t.ravel().tolist())) > 8  # 16 draws from `limit` phases, not one phase
+    assert t.shape == (2, 4) and t.min() >= 0 and t.max() < limit
+    assert len(set(t.ravel().tolist())) > 1  # not one phase for all 8 envs
     assert (np.asarray(plain.seeds.env_state.info["t"]) == 0).all()
     assert not (t[0] == t[1]).all()  # the seeds draw independently
     without_t = lambda s: s.replace(  # noqa: E731
@@ -603,12 +604,17 @@ def test_stagger_resets_spreads_the_first_episodes_and_leaves_the_rest_of_the_st
 
 
 def test_stagger_resets_keeps_hlps_segments_in_step_or_refuses():
+    """For HLPS the start phases are multiples of k, taken from the agent itself; a k that
+    does not divide the episode is refused before anything runs."""
     hlps = point_config(agent="hlps", stagger_resets=True)
-    assert train.stagger_grid(hlps) == hlps.hlps.k
-    assert train.stagger_grid(point_config(stagger_resets=True)) == 1  # flat SAC: any step
     env = envs.make("point")  # 25-step episodes
+    agent = train.make_agent(with_overrides(hlps, {"hlps": {"k": 5}}), env)
+    assert train.stagger_grid(agent) == 5
+    assert train.stagger_grid(train.make_agent(point_config(), env)) == 1  # flat SAC
+    staggered = train.Programs(with_overrides(hlps, {"hlps": {"k": 5}}), env, agent)
+    t = np.asarray(jax.jit(staggered._init_seed)(jax.random.PRNGKey(0)).env_state.info["t"])
+    assert (t % 5 == 0).all() and t.max() < 25 and len(set(t.tolist())) > 1
     bad = with_overrides(hlps, {"hlps": {"k": 4}})
     with pytest.raises(ValueError, match="hlps.k 4 and 25-step episodes"):
-        train.make_agent(bad, env)
-    train.make_agent(with_overrides(hlps, {"hlps": {"k": 5}}), env)  # 5 divides 25
-    train.make_agent(with_overrides(bad, {"stagger_resets": False}), env)  # no stagger: any k
+        train.Programs(bad, env)
+    train.Programs(with_overrides(bad, {"stagger_resets": False}), env)  # no stagger: any k
