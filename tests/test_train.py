@@ -63,11 +63,11 @@ def test_env_step_is_traced_once_per_program(point_run):
     fn, env = point_run["train"], point_run["env"]
     # one trace in the interval program, one in the evaluation program — for 2 intervals
     assert env.step_traces == 2
-    fn(steps=4000 + 3 * 2000, log=lambda *_: None)  # three more intervals, no new trace
+    fn(steps=4000 + 2000, log=lambda *_: None)  # three intervals, no new trace
     assert env.step_traces == 2
     # a shorter interval (end of a run, first after a resume) adds one program, once
-    fn(steps=11_000, log=lambda *_: None)
-    fn(steps=12_500, log=lambda *_: None)
+    fn(steps=7_000, log=lambda *_: None)  # 3 intervals and a partial one of 250 steps
+    fn(steps=8_500, log=lambda *_: None)  # 4 intervals and a partial one of 125 steps
     assert env.step_traces == 3
 
 
