@@ -8,6 +8,8 @@ observation it ended on is kept in ``info["final_obs"]`` for the replay buffer.
 
 from __future__ import annotations
 
+import numbers
+
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
@@ -96,7 +98,11 @@ def stagger_episodes(state: State, key: jax.Array, episode_length: int, multiple
             f"info['t'] of shape [N], got {None if t is None else (t.shape, t.dtype)}; "
             "allowed: the envs of this package, reset through VmapAutoReset"
         )
-    if episode_length < 1 or multiple < 1 or episode_length % multiple:
+    whole = all(
+        isinstance(v, numbers.Integral) and not isinstance(v, bool)
+        for v in (episode_length, multiple)
+    )
+    if not whole or episode_length < 1 or multiple < 1 or episode_length % multiple:
         raise ValueError(
             f"episode_length {episode_length} with multiple {multiple}; allowed: integers "
             ">= 1, multiple a divisor of episode_length"

@@ -508,6 +508,8 @@ def test_two_seed_run_logs_hlps_metrics_and_latents(hlps_run):
     assert int(state.seeds.agent.gp_steps[0]) == 800 // 20 - 196 // 20
     w = jax.tree.leaves(state.seeds.agent.encoder_params)[0]
     assert not np.allclose(w[0], w[1])  # independent seeds
+    # every segment ends in all envs at once: one high-level column per k steps
+    np.testing.assert_array_equal(state.seeds.buffer.high.size, [200 // hlps_run["cfg"].hlps.k] * 2)
 
 
 def test_hlps_resume_is_bit_identical(hlps_run, tmp_path):

@@ -139,7 +139,7 @@ def test_stagger_episodes_needs_a_step_counter_and_a_positive_limit():
     with pytest.raises(ValueError, match="got None"):
         stagger_episodes(no_t, jax.random.PRNGKey(0), 5)
     timed = VmapAutoReset(_TimeLimited()).reset(jax.random.split(jax.random.PRNGKey(0), 2))
-    for limit, multiple in ((0, 1), (5, 2), (5, 0)):
+    for limit, multiple in ((0, 1), (5, 2), (5, 0), (5, 2.5), (5.0, 1)):
         with pytest.raises(ValueError, match=f"episode_length {limit} with multiple {multiple}"):
             stagger_episodes(timed, jax.random.PRNGKey(0), limit, multiple)
 
