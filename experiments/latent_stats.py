@@ -46,6 +46,9 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.paper import Run
+from experiments.paper import episode_rows as rows_of
+
 NAME = re.compile(r"step(\d+)_seed(\d+)\.npz$")
 
 
@@ -132,9 +135,6 @@ def stats(
 def episode_rows(loaded, name: str) -> list[dict]:
     """``figures.plot_latents``'s rows (``latents.csv`` columns) from :func:`load`'s output:
     per evaluation and seed, the first eval-goal episode, one row per step."""
-    from experiments.paper import Run
-    from experiments.paper import episode_rows as rows_of
-
     run = Run("latents", name, "eval goal", "hlps", {})
     return [
         row
