@@ -23,7 +23,9 @@
 BUDGET=${BUDGET:-590}
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
-TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64} EVAL=${EVAL:-50000}
+# AGENT: any hierarchical --agent (default hlps); `oracle` (true x, y subgoals, nothing
+# learned about them) bounds what the low level learns in the same steps with a fixed goal space.
+AGENT=${AGENT:-hlps} TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64} EVAL=${EVAL:-50000}
 for name in N UPD EVAL; do  # whole numbers >= 1, before any arithmetic divides by them
   [[ "${!name}" =~ ^[1-9][0-9]*$ ]] || { echo "$name=${!name}: allowed a whole number >= 1"; exit 2; }
 done
@@ -32,7 +34,7 @@ STEPS=${STEPS:-$(python3 -c "print(12 * max(1, round($EVAL / $N)) * $N)")}
 # RUNS_DIR: where the trainer writes its run (checkpoints stay there; default /tmp/runs). A
 # result counts only if one command trains it, so a run left by an earlier command of a warm
 # machine is removed first (RESUME=1 keeps it and the trainer resumes it).
-run=${TASK}_hlps_gpu runs=${RUNS_DIR:-/tmp/runs}
+run=${TASK}_${AGENT}_gpu runs=${RUNS_DIR:-/tmp/runs}
 [ "${RESUME:-0}" = 1 ] || rm -rf "${runs:?}/$run"
 # The trainer's --time-limit counts from inside train() (after imports and env setup) and
 # excludes the checkpoint it saves when it stops early (2026-12-24: a 10-seed Push run was
@@ -43,7 +45,7 @@ if [ "$limit" -lt 60 ]; then
   echo "BUDGET=$BUDGET leaves a --time-limit of $limit s; allowed: a BUDGET that leaves >= 60 s"
   exit 2
 fi
-args=(--task "$TASK" --agent hlps --seeds "${SEEDS:-10}" --num-envs "$N"
+args=(--task "$TASK" --agent "$AGENT" --seeds "${SEEDS:-10}" --num-envs "$N"
       --steps "$STEPS" --eval-every "$EVAL"
       --utd "$(python3 -c "print($UPD / $N)")" --batch-size "$((128 * N / UPD))"
       --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
