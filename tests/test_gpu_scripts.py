@@ -1,6 +1,6 @@
 """The device scripts of ``experiments/gpu/`` without a GPU: every one parses, and
 ``run_learning.sh`` hands the trainer the flags its header promises (a ``--time-limit`` that
-fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``EXTRA``), refuses a
+fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``AGENT``, ``EXTRA``), refuses a
 ``BUDGET`` without room, starts from a clean run directory (``RESUME=1`` keeps it) and
 brings ``metrics.csv`` back under ``$OUT``, also while the trainer still runs. ``python3``
 and ``nvidia-smi`` are stand-ins that record what they are asked; only ``python3 -c
@@ -112,6 +112,7 @@ def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
         TASK="antpush",
         NOISE="0.1",
         EXTRA="--hlps.far-cap 2",
+        AGENT="oracle",
     )
     # BUDGET minus the seconds spent so far (< 5 here) minus 40 for the trainer's start,
     # its stop-time checkpoint and the copy-out.
@@ -122,6 +123,7 @@ def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
     assert flags["--hlps.encoder-batch"] == "400"
     assert flags["--learning-starts"] == str(60 * 256)
     assert flags["--hlps.far-cap"] == "2"
+    assert flags["--agent"] == "oracle" and flags["--run"] == "antpush_oracle_gpu"
     assert (out / "command.txt").read_text().startswith("python3 -m hlps_jax.train")
 
 
@@ -129,6 +131,7 @@ def test_run_learning_caps_the_trainer_limit_at_540_s(fake_device):
     flags, out = run_learning(fake_device)  # BUDGET 590 by default, for timeout_s 600
     assert flags["--time-limit"] == "540"
     assert flags["--num-envs"] == "256" and flags["--seeds"] == "10"
+    assert flags["--agent"] == "hlps" and flags["--run"] == "antmaze_hlps_gpu"
     # The stand-in trainer's metrics came back under $OUT.
     assert (out / "metrics.csv").read_text().startswith("env_steps")
 
