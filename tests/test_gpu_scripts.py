@@ -1,7 +1,7 @@
 """The device scripts of ``experiments/gpu/`` without a GPU: every one parses, and
 ``run_learning.sh`` hands the trainer the flags its header promises (a ``--time-limit`` that
-fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``AGENT``, ``EXTRA``), refuses a
-``BUDGET`` without room, starts from a clean run directory (``RESUME=1`` keeps it) and
+fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``AGENT``, ``EXTRA``),
+refuses a ``BUDGET`` without room, starts from a clean run directory (``RESUME=1`` keeps it) and
 brings ``metrics.csv`` back under ``$OUT``, also while the trainer still runs. ``python3``
 and ``nvidia-smi`` are stand-ins that record what they are asked; only ``python3 -c
 'print(…)'`` (the scripts' arithmetic) runs for real.
