@@ -168,6 +168,9 @@ def test_run_learning_refuses_a_budget_without_room_and_clears_old_runs(fake_dev
     for name, value in (("N", "0"), ("UPD", "x"), ("EVAL", "-5")):
         output, _ = run_learning(fake_device, expect_rc=2, **{name: value})
         assert f"{name}={value}: allowed a whole number >= 1" in output
+    for agent in ("sac", "../x", "hlps oracle"):
+        output, _ = run_learning(fake_device, expect_rc=2, AGENT=agent)
+        assert f"AGENT={agent}: allowed one of hlps" in output
     output, out = run_learning(fake_device, expect_rc=2, BUDGET="90")
     assert "BUDGET=90 leaves a --time-limit of" in output and ">= 60 s" in output
     assert not (out / "command.txt").exists()  # refused before the trainer's command
@@ -180,3 +183,12 @@ def test_run_learning_refuses_a_budget_without_room_and_clears_old_runs(fake_dev
     (old / "left_over").write_text("")
     flags, _ = run_learning(fake_device, RESUME="1")
     assert "found an earlier command's run" in flags["_text"]
+
+
+def test_run_learning_allows_exactly_the_hierarchical_methods():
+    """The script's AGENT list is the agent's METHODS (a new method passes the check)."""
+    from hlps_jax.agents.hlps import METHODS
+
+    text = (GPU / "run_learning.sh").read_text()
+    line = next(x for x in text.splitlines() if x.startswith('case " hlps'))
+    assert line.split('"')[1].split() == list(METHODS)

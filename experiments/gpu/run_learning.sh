@@ -26,6 +26,11 @@ export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest
 # AGENT: any hierarchical --agent (default hlps); `oracle` (true x, y subgoals, nothing
 # learned about them) bounds what the low level learns in the same steps with a fixed goal space.
 AGENT=${AGENT:-hlps} TASK=${TASK:-antmaze} N=${N:-256} UPD=${UPD:-64} EVAL=${EVAL:-50000}
+# AGENT names the run directory that is removed below, so only the method names pass.
+case " hlps hlps_a hlps_b lesson hess oracle hiro hrac " in
+  *" $AGENT "*) ;;
+  *) echo "AGENT=$AGENT: allowed one of hlps hlps_a hlps_b lesson hess oracle hiro hrac"; exit 2 ;;
+esac
 for name in N UPD EVAL; do  # whole numbers >= 1, before any arithmetic divides by them
   [[ "${!name}" =~ ^[1-9][0-9]*$ ]] || { echo "$name=${!name}: allowed a whole number >= 1"; exit 2; }
 done
