@@ -22,7 +22,16 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   the latent moved in the segment's k steps), ``segment_walk``, the same for the torso x, y
   (how far the ant moved), and ``segment_progress``, the median of how much closer to g the
   segment ended (asked minus ‖g − z_end‖; ≤ 0: no progress). Subgoals out of reach show as
-  ``subgoal_asked`` ≫ ``segment_travel``.
+  ``subgoal_asked`` ≫ ``segment_travel``;
+- ``first_walk``: the median over episodes of ‖xy[k − 1] − xy[0]‖, how far the torso moved in
+  the first segment (from the first saved state), the one segment of every episode that
+  starts far from the goal. ``segment_walk`` pools every later segment, and once the ant has
+  reached its goal or stalls at a wall those are the segments it stands in, so a median near
+  the noise floor does not mean that it cannot walk: with ``xy_noise`` σ a standing ant's
+  median walk over k steps is σ·√(2k·ln 2) (0.83 at σ 0.1, k 50), the median of a Rayleigh
+  law of scale σ√k. In the 10 × 1 024 Push run with the cap (0f, docs/gpu-notes.md)
+  ``segment_walk`` stayed at 0.8–1.2 while ``first_walk`` rose from 0.8 to 3.3 (means over
+  seeds).
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -127,6 +136,7 @@ def stats(
         row["segment_travel"] = float(np.median(np.linalg.norm(z1 - z0, axis=-1)))
         row["segment_walk"] = float(np.median(np.linalg.norm(xy[ends] - xy[starts], axis=-1)))
         row["segment_progress"] = float(np.median(asked - np.linalg.norm(g0 - z1, axis=-1)))
+        row["first_walk"] = float(np.median(np.linalg.norm(xy[k - 1] - xy[0], axis=-1)))
     if goal is not None:
         row["closest_goal"] = float(np.linalg.norm(xy[:, :e] - goal, axis=-1).min())
     return row

@@ -158,3 +158,23 @@ def test_segments_compare_the_asked_subgoal_with_the_latents_travel():
     assert "subgoal_asked" not in latent_stats.stats(segments(), goal=None)
     with pytest.raises(ValueError, match="needs at least 8 steps"):
         latent_stats.stats(segments(), goal=None, k=4)
+
+
+def test_first_walk_sees_the_walk_that_standing_segments_hide():
+    """An ant that walks 0.8 a step for the first k − 1 steps and then stands: every later
+    segment walks 0, the first one 0.8 (k − 1). A standing ant under x, y noise σ walks the
+    Rayleigh median σ·√(2k·ln 2) per segment (the floor the docstring names)."""
+    k, steps = 5, 20
+    walk = 0.8 * np.minimum(np.arange(steps), k - 1)
+    xy = np.zeros((steps, 4, 2))
+    xy[:, :, 0] = walk[:, None]
+    row = latent_stats.stats({"z": xy, "subgoal": xy, "xy": xy}, goal=None, k=k)
+    assert row["segment_walk"] == 0.0
+    assert row["first_walk"] == pytest.approx(0.8 * (k - 1))
+    sigma, rng = 0.1, np.random.default_rng(0)
+    noise = np.cumsum(sigma * rng.standard_normal((steps, 2000, 2)), axis=0)
+    row = latent_stats.stats({"z": noise, "subgoal": noise, "xy": noise}, goal=None, k=k)
+    floor = sigma * np.sqrt(2 * k * np.log(2))
+    assert row["segment_walk"] == pytest.approx(floor, rel=0.03)
+    # the first segment has k - 1 noisy steps after xy[0]
+    assert row["first_walk"] == pytest.approx(sigma * np.sqrt(2 * (k - 1) * np.log(2)), rel=0.05)
