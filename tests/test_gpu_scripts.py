@@ -1,8 +1,9 @@
 """The device scripts of ``experiments/gpu/`` without a GPU: every one parses, and
 ``run_learning.sh`` hands the trainer the flags its header promises (a ``--time-limit`` that
 fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``AGENT``, ``EXTRA``),
-refuses a ``BUDGET`` without room, starts from a clean run directory (``RESUME=1`` keeps it) and
-brings ``metrics.csv`` back under ``$OUT``, also while the trainer still runs. ``python3``
+refuses a ``BUDGET`` without room, starts from a clean run directory (``RESUME=1`` keeps it),
+brings ``metrics.csv`` back under ``$OUT``, also while the trainer still runs, and returns only
+the compilation-cache files the command added. ``python3``
 and ``nvidia-smi`` are stand-ins that record what they are asked; only ``python3 -c
 'print(…)'`` (the scripts' arithmetic) runs for real.
 
@@ -16,6 +17,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tarfile
 from pathlib import Path
 
 import pytest
@@ -32,6 +34,11 @@ if [ "$1" = -m ] && [ "$2" = hlps_jax.train ]; then
   done
   [ -e "$runs/$run/left_over" ] && echo "found an earlier command's run" >> "$FAKE_TRAIN_ARGS"
   mkdir -p "$runs/$run"; echo "env_steps,seed" > "$runs/$run/metrics.csv"
+  # FAKE_CACHE_FILE: a file the trainer's compile adds to the compilation cache.
+  if [ -n "${{FAKE_CACHE_FILE:-}}" ]; then
+    mkdir -p "$(dirname "$JAX_COMPILATION_CACHE_DIR/$FAKE_CACHE_FILE")"
+    echo new > "$JAX_COMPILATION_CACHE_DIR/$FAKE_CACHE_FILE"
+  fi
   # FAKE_TRAIN_SLEEP: stay running, so only the background copier can bring metrics back.
   sleep "${{FAKE_TRAIN_SLEEP:-0}}"; touch "$FAKE_TRAIN_ARGS.done"; exit 0
 fi
@@ -183,6 +190,27 @@ def test_run_learning_refuses_a_budget_without_room_and_clears_old_runs(fake_dev
     (old / "left_over").write_text("")
     flags, _ = run_learning(fake_device, RESUME="1")
     assert "found an earlier command's run" in flags["_text"]
+
+
+def test_run_learning_brings_back_only_the_cache_files_it_added(fake_device):
+    """jaxcache.tgz holds the files the trainer added to the carried .jaxcache, nothing that
+    was carried in (the whole cache outgrew the 16 MB a returned file may have), and a
+    command that compiled nothing new brings no archive back."""
+    root = fake_device[0]
+    (root / ".jaxcache" / "autotune").mkdir(parents=True)
+    (root / ".jaxcache" / "jit__interval-old-cache").write_text("old")
+    (root / ".jaxcache" / "autotune" / "old.textproto").write_text("old")
+    for expected in (["./autotune/new.textproto"], None):
+        shutil.rmtree(fake_device[2] / "out", ignore_errors=True)
+        flags, out = run_learning(
+            fake_device, BUDGET="300", FAKE_CACHE_FILE="autotune/new.textproto"
+        )
+        if expected is None:  # the second command finds the file carried in
+            assert not (out / "jaxcache.tgz").exists()
+        else:
+            with tarfile.open(out / "jaxcache.tgz") as tar:
+                assert sorted(m.name for m in tar.getmembers() if m.isfile()) == expected
+    assert (root / ".jaxcache" / "jit__interval-old-cache").read_text() == "old"
 
 
 def test_run_learning_allows_exactly_the_hierarchical_methods():

@@ -65,6 +65,8 @@ fi
 if [ -n "${EXTRA:-}" ]; then read -ra extra <<< "$EXTRA"; args+=("${extra[@]}"); fi
 echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
 echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
+carried=$(mktemp)  # the cache's files as carried in: only the ones the trainer adds go back
+( cd .jaxcache 2>/dev/null && find . -type f | sort ) > "$carried"
 # --time-limit ends the run at the last interval boundary that fits (its evaluation done);
 # the timeout is only a guard (#8 lost its 300 k interval to a bare timeout).
 # metrics.csv is copied out every COPY_EVERY (15) s, through a temporary file so a kill
@@ -82,8 +84,16 @@ rm -f "$OUT/.metrics.tmp"; grep -v -i warp "$OUT/train.log" | tail -15
 cp "$runs/$run/metrics.csv" "$OUT/metrics.csv" 2>/dev/null
 cp "$runs/$run/config.json" "$OUT/config.json" 2>/dev/null
 tar -C "$runs/$run" -czf "$OUT/latents.tgz" latents 2>/dev/null
-# The compiled programs, for the next command of the session: unpack into .jaxcache here and
-# carry [".whl", ".jaxcache"] (the working tree travels up to 64 MiB; .whl takes 38).
-tar -C .jaxcache -czf "$OUT/jaxcache.tgz" . 2>/dev/null
-[ "$(stat -c %s "$OUT/jaxcache.tgz" 2>/dev/null || echo 0)" -le 16000000 ] || rm -f "$OUT/jaxcache.tgz"
+# The programs this command compiled, for the next command: unpack jaxcache.tgz into .jaxcache
+# here (it adds to what was carried) and carry [".whl", ".jaxcache"] (the working tree travels
+# up to 64 MiB; .whl takes 38). Only the new files go back: the whole cache grew past the 16 MB
+# a file may have (2026-12-24, twenty-seventh session), and then nothing came back.
+added=$(mktemp)
+( cd .jaxcache 2>/dev/null && find . -type f | sort | comm -13 "$carried" - ) > "$added"
+if [ -s "$added" ]; then
+  tar -C .jaxcache -czf "$OUT/jaxcache.tgz" -T "$added" 2>/dev/null
+  [ "$(stat -c %s "$OUT/jaxcache.tgz" 2>/dev/null || echo 0)" -le 16000000 ] ||
+    { rm -f "$OUT/jaxcache.tgz"; echo "jaxcache.tgz: over 16 MB, not brought back"; }
+fi
+echo "compilation cache: $(wc -l < "$added") files added"; rm -f "$carried" "$added"
 ls -la "$OUT"
