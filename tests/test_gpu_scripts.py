@@ -3,9 +3,9 @@
 fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``AGENT``, ``EXTRA``),
 refuses a ``BUDGET`` without room, starts from a clean run directory (``RESUME=1`` keeps it),
 brings ``metrics.csv`` back under ``$OUT``, also while the trainer still runs, and returns only
-the compilation-cache files the command added. ``python3``
-and ``nvidia-smi`` are stand-ins that record what they are asked; only ``python3 -c
-'print(…)'`` (the scripts' arithmetic) runs for real.
+the compilation-cache files the command added. ``python3`` and ``nvidia-smi`` are stand-ins
+that record what they are asked; only ``python3 -c 'print(…)'`` (the scripts' arithmetic) runs
+for real.
 
 A device minute lost to a script's own bookkeeping is not recoverable in a session: on
 2026-12-24 a learning command whose trainer limit did not fit the call's ``timeout_s`` was
