@@ -86,7 +86,7 @@ cp "$runs/$run/config.json" "$OUT/config.json" 2>/dev/null
 tar -C "$runs/$run" -czf "$OUT/latents.tgz" latents 2>/dev/null
 # The programs this command compiled, for the next command: unpack jaxcache.tgz into .jaxcache
 # here (it adds to what was carried) and carry [".whl", ".jaxcache"] (the working tree travels
-# up to 64 MiB; .whl takes 38). Only the new files go back: the whole cache grew past the 16 MB
+# up to 64 MiB; .whl takes 37). Only the new files go back: the whole cache grew past the 16 MB
 # a file may have (2026-12-24, twenty-seventh session), and then nothing came back.
 added=$(mktemp)
 ( cd .jaxcache 2>/dev/null && find . -type f | sort | comm -13 "$carried" - ) > "$added"
