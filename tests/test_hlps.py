@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import envs
-from hlps_jax import kalman, replay, train
+from hlps_jax import kalman, replay, sac, train
 from hlps_jax.agents.hlps import HLPSAgent, HLPSConfig, due
 from hlps_jax.config import preset, with_overrides
 from hlps_jax.sac import SACConfig
@@ -201,6 +201,71 @@ def test_intrinsic_reward_is_the_window_latent_distance_to_the_subgoal(agent_rol
         np.testing.assert_array_equal(batch.obs[i], np.concatenate([states[-1], g]))
         np.testing.assert_array_equal(batch.next_obs[i], np.concatenate([target, g]))
     assert crossed > 0  # some windows were cut at an episode start
+
+
+def test_relative_low_goal_enters_as_the_subgoal_minus_the_current_latent(agent_rollout):
+    """``relative_low_goal``: a sampled transition's inputs hold g − z(s_t) and g − z(s_{t+1}),
+    each z the float64 window posterior under the current φ (predecessors within the
+    episode), while the reward, the action and the state part stay the absolute-goal batch's.
+    Acting, the input is g − the Kalman latent: at a segment start, the high-level action."""
+    state, low = agent_rollout["state"], agent_rollout["buffers"].low
+    base = agent_rollout["agent"]
+    env_ = envs.PointEnv(episode_length=EPISODE, success_radius=1.0)
+    agent = HLPSAgent.for_env(
+        small_config(relative_low_goal=True), env_, batch_size=32, random_steps=0
+    )
+    key, b = jax.random.PRNGKey(11), 64
+    batch = jax.device_get(agent.low_batch(state, low, key, b))
+    plain = jax.device_get(base.low_batch(state, low, key, b))
+    np.testing.assert_array_equal(batch.reward, plain.reward)
+    np.testing.assert_array_equal(batch.action, plain.action)
+    np.testing.assert_array_equal(batch.obs[:, :-2], plain.obs[:, :-2])
+    np.testing.assert_array_equal(batch.next_obs[:, :-2], plain.next_obs[:, :-2])
+    env, start = jax.device_get(replay.sample_indices(low, key, b, window=T))
+    data = jax.tree.map(np.asarray, low.data)
+    amp, ell, noise = (float(v) for v in state.gp.positive())
+    oldest = int(low.head) - int(low.size)
+
+    def window_z(window):
+        x = np.stack(window).astype(np.float64)
+        f = np.asarray(agent.encode(state.encoder_params, jnp.asarray(x, jnp.float32)))
+        return posterior_last(x, f.astype(np.float64), amp, ell, noise)
+
+    cut = 0
+    for i in range(b):
+        cols = (oldest + start[i] + np.arange(T)) % low.capacity
+        e = env[i]
+        states, done = data.state[e, cols], data.done[e, cols]
+        now, nxt = [states[-1]], [data.next_state[e, cols[-1]]]
+        for m in range(T - 2, -1, -1):  # s_t's window: states[m] while in s_t's episode
+            if done[m : T - 1].any():
+                break
+            now.insert(0, states[m])
+        for m in range(T - 1, 0, -1):  # s_{t+1}'s window
+            if done[m : T - 1].any():
+                break
+            nxt.insert(0, states[m])
+        cut += len(now) < T
+        g = data.subgoal[e, cols[-1]]
+        np.testing.assert_array_equal(plain.obs[i, -2:], g)
+        np.testing.assert_allclose(batch.obs[i, -2:], g - window_z(now), rtol=2e-4, atol=5e-5)
+        np.testing.assert_allclose(batch.next_obs[i, -2:], g - window_z(nxt), rtol=2e-4, atol=5e-5)
+    assert cut > 0  # some of s_t's windows were cut at an episode start
+    # the inputs moved (z = 0 only at an episode's first state: zero state, zero biases)
+    assert np.median(np.abs(batch.obs[:, -2:] - plain.obs[:, -2:]).max(-1)) > 1e-2
+
+    wrapped = envs.VmapAutoReset(env_)
+    env_state = wrapped.reset(jax.random.split(jax.random.PRNGKey(5), N))
+    carry = agent.init_carry(state, env_state)
+    k = jax.random.PRNGKey(6)
+    action, carry = agent.act(state, carry, env_state, k, jnp.int32(10**6), deterministic=True)
+    s = agent.state_of(env_state.obs)
+    want = sac.act(state.low, jnp.concatenate([s, carry.high_action], -1), k, deterministic=True)
+    np.testing.assert_allclose(action, want, rtol=1e-5, atol=1e-6)
+    absolute, _ = base.act(
+        state, base.init_carry(state, env_state), env_state, k, jnp.int32(10**6), deterministic=True
+    )
+    assert np.abs(np.asarray(absolute) - np.asarray(action)).max() > 1e-4
 
 
 def test_rebased_subgoal_is_the_stored_action_on_the_current_window_latent(agent_rollout):
@@ -538,6 +603,9 @@ def test_config_rejects_windows_longer_than_the_warm_up():
         with_overrides(
             tiny_config(), {"hlps": {"rebase_subgoals": True, "relabel_latents": False}}
         ).validate()
+    for bad in ({"subgoal_space": "xy"}, {"relabel_latents": False}, {"correction": "hiro"}):
+        with pytest.raises(ValueError, match="hlps.relative_low_goal needs a learned subgoal"):
+            with_overrides(tiny_config(), {"hlps": {"relative_low_goal": True, **bad}}).validate()
     with pytest.raises(ValueError, match="hlps.k 60 is not shorter than the episode .50 steps"):
         train.Programs(with_overrides(tiny_config(learning_starts=400), {"hlps": {"k": 60}}))
 

@@ -93,7 +93,11 @@ class HLPSConfig:
     the current latent frame, ``g = clip(z(s_seg) + a, ±subgoal_range)`` with ``z(s_seg)`` the
     window latent of the segment's first state under the current φ and ``a`` the stored
     high-level action, instead of the absolute ``g`` set at collection time in an older
-    frame (docs/methods.md). ``drift_samples``: stored steps per training step behind the
+    frame (docs/methods.md). ``relative_low_goal`` (not in the paper or the official code, off
+    by default): the low level takes its latent subgoal relative to the current latent,
+    ``[s, g − z(s)]``, as every x, y method takes ``g − s_xy`` (z: the Kalman latent when
+    acting, the window latent under the current φ at sample time; the buffer and the reward
+    keep the absolute g). ``drift_samples``: stored steps per training step behind the
     ``subgoal_drift`` diagnostic (64: its mean's s.e. is 1/8 of their spread; one window
     posterior of that many segment starts per training step, whatever the update count, drawn
     off the training stream); 0 turns the diagnostic off. ``terminal_on_success``:
@@ -143,6 +147,7 @@ class HLPSConfig:
     high_buffer_size: int = 100_000
     relabel_latents: bool = True
     rebase_subgoals: bool = False
+    relative_low_goal: bool = False
     drift_samples: int = 64
     terminal_on_success: bool = True
     high: SACConfig = SACConfig(learn_alpha=False, init_alpha=0.2)
@@ -187,6 +192,16 @@ class HLPSConfig:
                 "hlps.rebase_subgoals needs a learned subgoal space (hlps.subgoal_space "
                 "'latent') and hlps.relabel_latents true (rewards from the current φ), got "
                 f"subgoal_space {self.subgoal_space!r}, relabel_latents {self.relabel_latents}"
+            )
+        if self.relative_low_goal and not (
+            self.learns_encoder and self.relabel_latents and self.correction == "none"
+        ):
+            raise ValueError(
+                "hlps.relative_low_goal needs a learned subgoal space (hlps.subgoal_space "
+                "'latent'; x, y subgoals always enter relative to the torso), hlps."
+                "relabel_latents true (z(s) from the current φ at sample time) and hlps."
+                f"correction 'none', got subgoal_space {self.subgoal_space!r}, relabel_latents "
+                f"{self.relabel_latents}, correction {self.correction!r}"
             )
         if self.subgoal_space == "xy" and self.latent_dim != 2:
             raise ValueError(
@@ -492,14 +507,18 @@ class HLPSAgent:
         """The state part of an observation ``[..., S + goal_dim] → [..., S]``."""
         return obs[..., : self.state_size]
 
-    def low_input(self, states: jax.Array, subgoal: jax.Array) -> jax.Array:
+    def low_input(self, states: jax.Array, subgoal: jax.Array, z=None) -> jax.Array:
         """The low level's input ``[s, g]`` (``[..., S] , [..., d] → [..., S + d]``). For x, y
         subgoals (Oracle, HIRO, HRAC) the goal enters relative to the torso, ``g − s_xy``: HIRO's
         and HRAC's controller input (their goal transition ``g' = s + g − s'`` keeps the absolute
         ``g`` fixed), and the only form that locates the goal on the image variants, where the
-        networks see x, y zeroed. The buffer and the reward keep the absolute ``g``."""
+        networks see x, y zeroed. With ``relative_low_goal`` a latent goal enters as ``g − z``,
+        ``z [..., d]`` the latent of ``states``. The buffer and the reward keep the absolute
+        ``g``."""
         if self.config.subgoal_space == "xy":
             subgoal = subgoal - states[..., :2]
+        elif self.config.relative_low_goal:
+            subgoal = subgoal - z
         return jnp.concatenate([states, subgoal], axis=-1)
 
     def _optimizers(self):
@@ -677,7 +696,7 @@ class HLPSAgent:
             seg_start=jnp.where(new, carry.steps_done, carry.seg_start),
             explored=jnp.where(new, explored, carry.explored),
         )
-        low_obs = self.low_input(self.state_of(obs), subgoal)
+        low_obs = self.low_input(self.state_of(obs), subgoal, z)
         if deterministic:
             return sac.act(state.low, low_obs, k_low, deterministic=True), carry
         action = branch(
@@ -829,7 +848,8 @@ class HLPSAgent:
         """``size`` low-level transitions
         ``([s_t, g_t], a_t, −‖z(s_{t+1}) − g_t‖, [s_{t+1}, g_t])``; z from
         :meth:`window_latent` with the current φ (or the stored Kalman latent). With
-        ``rebase_subgoals``, ``g_t`` is :meth:`rebased_subgoal` (else the stored one)."""
+        ``rebase_subgoals``, ``g_t`` is :meth:`rebased_subgoal` (else the stored one); with
+        ``relative_low_goal`` the inputs hold ``g_t − z(s_t)`` and ``g_t − z(s_{t+1})``."""
         cfg, t = self.config, self.config.window
         # Rebasing reaches back to the segment's first step (≤ k − 1 earlier) and its window.
         span = t + cfg.k - 1 if cfg.rebase_subgoals else t
@@ -848,11 +868,20 @@ class HLPSAgent:
         else:
             subgoal = last.subgoal
         reward = -safe_norm(z_next - subgoal)
+        z_now = None
+        if cfg.relative_low_goal:  # s_t's window: the t − 1 stored states before it
+            z_now, _ = self.window_latent(
+                state.encoder_params,
+                state.gp,
+                items.state[:, :-1],
+                items.done[:, :-1],
+                last.state,
+            )
         return Transition(
-            obs=self.low_input(last.state, subgoal),
+            obs=self.low_input(last.state, subgoal, z_now),
             action=last.action,
             reward=reward,
-            next_obs=self.low_input(last.next_state, subgoal),
+            next_obs=self.low_input(last.next_state, subgoal, z_next),
             discount=last.discount,
         )
 
