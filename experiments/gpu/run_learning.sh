@@ -11,9 +11,11 @@
 # the usual remedy for fewer, larger steps is a larger step size (sqrt(N/UPD) is the cautious
 # rule); not yet measured (docs/gpu-notes.md, plan).
 # Highest matmul precision (physics). metrics.csv, config.json, latents.tgz and the log come back
-# under $OUT; copy them to results/table3-gpu/raw/<task>-deterministic-hlps/ (σ = 0 runs), collect
-# with experiments.paper.collect into results/table3-gpu/, write its manifest.json (device,
-# command) and run `make figures` here (results/table3-gpu/README.md says how it was done).
+# under $OUT; collect them here with
+#   .venv/bin/python -m experiments.collect_gpu <files_at> --experiment table3-gpu \
+#     --variant deterministic-n1024-upd1024 --wall <wall_s> --command '<this command>'
+# (table1-gpu for antpush): the raw run, its latent statistics, the manifest entry, runs.csv
+# and `make figures`.
 # Usage on the device, from the repo root with .whl carried:
 #   TASK=antmaze NOISE=0.0 UPD=256 bash experiments/gpu/run_learning.sh
 # BUDGET (seconds for the whole command, setup and copy-out included) must stay below the run

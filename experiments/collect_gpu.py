@@ -1,0 +1,248 @@
+"""Collect one GPU learning run into ``results/<experiment>/``: what
+``experiments/gpu/run_learning.sh`` brought back under ``$OUT`` (``files_at`` on this machine)
+becomes a raw run, a ``manifest.json`` entry, the experiment's ``runs.csv`` and, with
+``make figures``, its table and curves.
+
+    python -m experiments.collect_gpu FILES_AT --experiment table1-gpu \\
+        --variant dense-n1024-upd1024-cap2 --wall 545 \\
+        --command 'N=1024 UPD=1024 TASK=antpush NOISE=0.1 bash experiments/gpu/run_learning.sh'
+
+Steps:
+
+1. check ``FILES_AT``: ``metrics.csv``, ``config.json``, ``command.txt`` (the trainer's
+   command), ``gpu.txt`` (``nvidia-smi``'s card line, then jax's devices) and ``train.log``;
+   ``latents.tgz`` is optional;
+2. copy them (not the latents or the compilation cache) to
+   ``raw/<task>-<variant>-<method>/`` (task and method from ``config.json``);
+3. with ``latents.tgz``: :mod:`experiments.latent_stats` writes ``latent_stats.json`` and
+   ``latents.png`` there, with the task's fixed eval goal and the run's k;
+4. add the run to ``manifest.json`` (wall seconds, env steps per seed reached, the device
+   command, the trainer command, the card, the time and the commit the run was made at),
+   creating the manifest for a new experiment;
+5. rebuild ``runs.csv`` from every run in the manifest (:func:`experiments.paper.collect`)
+   and, unless ``--no-figures``, run :mod:`experiments.figures`.
+
+A run already collected is refused unless ``--replace``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+REQUIRED = ("metrics.csv", "config.json", "command.txt", "gpu.txt", "train.log")
+VARIANT = re.compile(r"^[a-z0-9][a-z0-9.]*(-[a-z0-9.]+)*$")
+METHOD = re.compile(r"^[a-z0-9_]+$")
+
+
+class CollectError(ValueError):
+    """Bad input: the message says what was wrong and what is allowed."""
+
+
+def run_key(task: str, variant: str, method: str) -> str:
+    """``<task>-<variant>-<method>``, the name that :func:`parse_key` splits back."""
+    if not METHOD.match(task) or "-" in task:
+        raise CollectError(f"task {task!r}: allowed are lower-case letters, digits and '_'")
+    if not VARIANT.match(variant):
+        raise CollectError(
+            f"--variant {variant!r}: allowed are lower-case words of letters, digits and '.' "
+            "joined by single '-', e.g. dense-n1024-upd1024-cap2"
+        )
+    if not METHOD.match(method):
+        raise CollectError(f"method {method!r}: allowed are lower-case letters, digits and '_'")
+    return f"{task}-{variant}-{method}"
+
+
+def parse_key(key: str) -> tuple[str, str, str]:
+    """``(task, variant, method)`` of a manifest key (tasks and methods hold no '-')."""
+    task, rest = key.split("-", 1)
+    variant, method = rest.rsplit("-", 1)
+    return task, variant, method
+
+
+def _git_head() -> str:
+    out = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False
+    )
+    return out.stdout.strip() or "unknown"
+
+
+def _read_run(source: Path) -> dict:
+    if not source.is_dir():
+        raise CollectError(f"{source}: not a directory (the run's files_at, with {REQUIRED})")
+    missing = [name for name in REQUIRED if not (source / name).is_file()]
+    if missing:
+        raise CollectError(
+            f"{source}: missing {', '.join(missing)}; run_learning.sh brings back {REQUIRED}"
+        )
+    try:
+        config = json.loads((source / "config.json").read_text())
+        task, agent = config["task"], config["agent"]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise CollectError(f"{source}/config.json: not a trainer config ({err})") from err
+    with open(source / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    try:
+        steps = max(int(float(r["env_steps"])) for r in rows)
+    except (KeyError, ValueError, TypeError) as err:  # no rows, or no env_steps column
+        raise CollectError(f"{source}/metrics.csv: no evaluation rows ({err!r})") from err
+    gpu_lines = (source / "gpu.txt").read_text().splitlines()
+    card = gpu_lines[0].split(",")[0].strip() if gpu_lines else ""
+    jax_version = ""
+    for line in gpu_lines[1:]:
+        if line.startswith("jax "):
+            jax_version = line.split()[1]
+    return {
+        "config": config,
+        "task": task,
+        "agent": agent,
+        "steps": steps,
+        "card": card or "unknown",
+        "jax": jax_version,
+        "trainer_command": (source / "command.txt").read_text().strip(),
+    }
+
+
+def _copy_and_summarise(source: Path, raw: Path, run: dict, variant: str, log) -> None:
+    """Steps 2 and 3: the files into ``raw``, then the latent statistics if there are latents."""
+    from envs.tasks import TASKS
+    from experiments import latent_stats
+
+    for name in REQUIRED:
+        shutil.copy2(source / name, raw / name)
+    latents = source / "latents.tgz"
+    if latents.is_file():
+        spec = TASKS.get(run["task"])
+        args = [str(latents), "--out", str(raw / "latent_stats.json")]
+        args += ["--plot", str(raw / "latents.png"), "--name", f"{run['task']} · {variant}"]
+        args += ["--k", str(run["config"].get("hlps", {}).get("k", 50))]
+        if spec is not None:
+            args += ["--goal", ",".join(str(v) for v in spec.eval_goal[:2])]
+        if latent_stats.main(args) != 0:
+            raise CollectError(f"{latents}: experiments.latent_stats failed (above)")
+    else:
+        log(f"no latents.tgz in {source}: no latent_stats.json")
+
+
+def collect_run(
+    source: Path,
+    results: Path,
+    experiment: str,
+    variant: str,
+    wall_s: float,
+    command: str,
+    method: str | None = None,
+    commit: str | None = None,
+    replace: bool = False,
+    log=print,
+) -> str:
+    """Steps 1–5 of the module docstring but the figures; returns the run's key."""
+    from experiments import paper
+
+    if not re.match(r"^[a-z0-9][a-z0-9.-]*$", experiment):
+        raise CollectError(
+            f"--experiment {experiment!r}: allowed are lower-case letters, digits, '.' and '-'"
+        )
+    if not wall_s > 0:
+        raise CollectError(f"--wall {wall_s}: the command's wall seconds, a number > 0")
+    if not command.strip():
+        raise CollectError("--command is empty: give the exact device command that ran")
+    run = _read_run(source)
+    method = method or run["agent"]
+    key = run_key(run["task"], variant, method)
+    exp_dir = results / experiment
+    raw = exp_dir / "raw" / key
+    manifest_path = exp_dir / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else None
+    known = manifest is not None and key in manifest.get("runs", {})
+    if (raw.exists() or known) and not replace:
+        raise CollectError(f"{key} is already collected in {exp_dir}; pass --replace to redo it")
+    commit = commit or _git_head()
+
+    fresh = not raw.exists()
+    raw.mkdir(parents=True, exist_ok=True)
+    try:
+        _copy_and_summarise(source, raw, run, variant, log)
+    except BaseException:
+        if fresh:  # leave no half-collected run behind
+            shutil.rmtree(raw)
+        raise
+
+    if manifest is None:
+        manifest = {
+            "experiment": experiment,
+            "seeds": run["config"].get("seeds"),
+            "environment": {
+                "device_kind": run["card"],
+                "platform": "gpu",
+                "jax": run["jax"],
+                "commit": commit,
+                "JAX_DEFAULT_MATMUL_PRECISION": "highest",
+            },
+            "runs": {},
+        }
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:00+00:00")
+    manifest.setdefault("runs", {})[key] = {
+        "wall_s": int(wall_s) if float(wall_s).is_integer() else wall_s,
+        "steps": run["steps"],
+        "command": command.strip(),
+        "trainer_command": run["trainer_command"],
+        "device_kind": run["card"],
+        "timestamp": now,
+        "commit": commit,
+    }
+    exp_dir.mkdir(parents=True, exist_ok=True)
+    tmp = manifest_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    tmp.replace(manifest_path)
+
+    runs = [paper.Run(experiment, *parse_key(k), {}) for k in manifest["runs"]]
+    rows = paper.collect(runs, exp_dir / "raw", exp_dir)
+    log(f"{key}: {run['steps']} env steps per seed on {run['card']}; runs.csv has {rows} rows")
+    return key
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("source", type=Path, help="the run's files_at (run_learning.sh's $OUT)")
+    parser.add_argument("--experiment", required=True, help="e.g. table1-gpu, table3-gpu")
+    parser.add_argument("--variant", required=True, help="e.g. dense-n1024-upd1024-cap2")
+    parser.add_argument("--method", default=None, help="default: the run's agent")
+    parser.add_argument("--wall", type=float, required=True, help="the command's wall seconds")
+    parser.add_argument("--command", required=True, help="the exact device command")
+    parser.add_argument("--commit", default=None, help="the commit it ran at (default: HEAD)")
+    parser.add_argument("--results", type=Path, default=Path("results"))
+    parser.add_argument("--replace", action="store_true", help="redo a run already collected")
+    parser.add_argument("--no-figures", action="store_true", help="skip experiments.figures")
+    args = parser.parse_args(argv)
+    try:
+        collect_run(
+            args.source,
+            args.results,
+            args.experiment,
+            args.variant,
+            args.wall,
+            args.command,
+            method=args.method,
+            commit=args.commit,
+            replace=args.replace,
+        )
+    except CollectError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if not args.no_figures:
+        from experiments import figures
+
+        return figures.main(["--results", str(args.results)])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

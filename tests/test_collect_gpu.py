@@ -1,0 +1,140 @@
+"""experiments.collect_gpu on a synthetic run_learning.sh output: the raw copy, the latent
+statistics with the task's goal, the manifest entry, runs.csv over every collected run, and
+bad input refused with a clear error."""
+
+import csv
+import json
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import collect_gpu
+from experiments.collect_gpu import CollectError, collect_run, parse_key, run_key
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+T = 6  # steps per saved evaluation episode
+
+
+def fake_run(root: Path, task="antmaze", steps=(100, 200), seeds=2) -> Path:
+    """What run_learning.sh brings back: metrics, config, commands, card, log, latents."""
+    root.mkdir(parents=True)
+    with open(root / "metrics.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_steps", "seed", "success_eval_goal", "success_random_goal"])
+        for s in steps:
+            for seed in range(seeds):
+                w.writerow([s, seed, 0.0, 0.1 * seed])
+    config = {"task": task, "agent": "hlps", "seeds": seeds, "hlps": {"k": 3}}
+    (root / "config.json").write_text(json.dumps(config))
+    (root / "command.txt").write_text("python3 -m hlps_jax.train --task antmaze\n")
+    (root / "gpu.txt").write_text("NVIDIA H200, 143771 MiB, 580\njax 0.11.2 [CudaDevice(id=0)]\n")
+    (root / "train.log").write_text("compiled in 1 s\n")
+    xy = np.zeros((T, 4, 2))
+    xy[:, 2, 1] = 2.0 * np.arange(T)  # a random-goal episode walks 10 along y
+    xy[:, 0, 1] = 1.6 * np.arange(T)  # the fixed-goal episode ends at (0, 8)
+    arrays = {"z": 2.0 * xy, "subgoal": 2.0 * xy + 1.0, "xy": xy}
+    lat = root / "latents"
+    lat.mkdir()
+    np.savez(lat / "step000000200_seed0.npz", **arrays)
+    with tarfile.open(root / "latents.tgz", "w:gz") as tar:
+        tar.add(lat, arcname="latents")
+    return root
+
+
+def runs_csv(exp_dir: Path) -> list[dict]:
+    with open(exp_dir / "runs.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_run_is_copied_summarised_and_added_to_the_manifest(tmp_path):
+    source = fake_run(tmp_path / "out")
+    results = tmp_path / "results"
+    cmd = "N=1024 UPD=1024 bash experiments/gpu/run_learning.sh"
+    key = collect_run(source, results, "table3-gpu", "deterministic-n1024", 545.0, cmd,
+                      commit="abc1234", log=lambda *_: None)  # fmt: skip
+    assert key == "antmaze-deterministic-n1024-hlps"
+    exp = results / "table3-gpu"
+    raw = exp / "raw" / key
+    for name in collect_gpu.REQUIRED:
+        assert (raw / name).read_bytes() == (source / name).read_bytes()
+    assert not (raw / "latents.tgz").exists()
+    stats = json.loads((raw / "latent_stats.json").read_text())
+    assert stats["goal"] == "0.0,8.0"  # antmaze's fixed eval goal
+    (row,) = stats["rows"]
+    assert row["walk_random"] == pytest.approx(10.0)
+    assert row["closest_goal"] == pytest.approx(0.0)
+    assert (raw / "latents.png").stat().st_size > 0
+
+    manifest = json.loads((exp / "manifest.json").read_text())
+    assert manifest["experiment"] == "table3-gpu" and manifest["seeds"] == 2
+    assert manifest["environment"]["device_kind"] == "NVIDIA H200"
+    assert manifest["environment"]["jax"] == "0.11.2"
+    entry = manifest["runs"][key]
+    assert entry["wall_s"] == 545 and isinstance(entry["wall_s"], int)
+    assert entry["steps"] == 200
+    assert entry["command"] == cmd
+    assert entry["trainer_command"] == "python3 -m hlps_jax.train --task antmaze"
+    assert (entry["device_kind"], entry["commit"]) == ("NVIDIA H200", "abc1234")
+    rows = runs_csv(exp)
+    assert len(rows) == 4
+    assert {(r["task"], r["variant"], r["method"]) for r in rows} == {
+        ("antmaze", "deterministic-n1024", "hlps")
+    }
+
+    # a second run joins the first in runs.csv; collecting the first again needs --replace
+    other = fake_run(tmp_path / "out2", steps=(100, 200, 300))
+    collect_run(other, results, "table3-gpu", "deterministic-n1024-cap2", 500, cmd,
+                commit="abc1234", log=lambda *_: None)  # fmt: skip
+    assert len(runs_csv(exp)) == 4 + 6
+    with pytest.raises(CollectError, match="already collected .* pass --replace"):
+        collect_run(source, results, "table3-gpu", "deterministic-n1024", 545, cmd,
+                    log=lambda *_: None)  # fmt: skip
+    collect_run(source, results, "table3-gpu", "deterministic-n1024", 546, cmd,
+                commit="def5678", replace=True, log=lambda *_: None)  # fmt: skip
+    manifest = json.loads((exp / "manifest.json").read_text())
+    assert manifest["runs"][key]["wall_s"] == 546 and len(manifest["runs"]) == 2
+    assert manifest["environment"]["commit"] == "abc1234"  # the first run's, kept
+    assert len(runs_csv(exp)) == 10
+
+
+def test_bad_input_is_refused_with_what_is_allowed(tmp_path, capsys):
+    source = fake_run(tmp_path / "out")
+    base = ["--experiment", "table1-gpu", "--wall", "500", "--command", "bash x.sh"]
+    base += ["--results", str(tmp_path / "results"), "--no-figures"]
+
+    def refused(args, message):
+        assert collect_gpu.main(args) == 2
+        assert message in capsys.readouterr().err
+
+    refused([str(source), "--variant", "Dense_cap", *base], "allowed are lower-case words")
+    refused([str(source), "--variant", "dense--cap", *base], "joined by single '-'")
+    refused([str(source), "--variant", "dense", "--method", "a-b", *base], "method 'a-b'")
+    refused([str(tmp_path / "nowhere"), "--variant", "dense", *base], "not a directory")
+    assert not (tmp_path / "results").exists()  # nothing written on refusal
+    wall0 = [*base]
+    wall0[wall0.index("500")] = "0"
+    refused([str(source), "--variant", "dense", *wall0], "--wall 0.0")
+    (source / "latents.tgz").write_bytes(b"not a tar")  # fails after the copy has begun
+    refused([str(source), "--variant", "dense", *base], "experiments.latent_stats failed")
+    assert not (tmp_path / "results" / "table1-gpu" / "raw" / "antmaze-dense-hlps").exists()
+    assert not (tmp_path / "results" / "table1-gpu" / "manifest.json").exists()
+    (source / "metrics.csv").unlink()
+    refused([str(source), "--variant", "dense", *base], "missing metrics.csv")
+
+
+def test_run_keys_split_back_including_every_committed_manifest():
+    for parts in [
+        ("antmaze_large", "dense-n1024-upd1024-cap2-enc1e-3", "hlps"),
+        ("pointmaze", "stochastic", "hlps_a"),
+    ]:
+        assert parse_key(run_key(*parts)) == parts
+    keys = [
+        k
+        for path in sorted(RESULTS.glob("*/manifest.json"))
+        for k in json.loads(path.read_text()).get("runs", {})
+    ]
+    assert len(keys) >= 20
+    for k in keys:
+        assert run_key(*parse_key(k)) == k
