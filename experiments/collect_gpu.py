@@ -31,6 +31,7 @@ import argparse
 import csv
 import datetime
 import json
+import math
 import re
 import shutil
 import subprocess
@@ -85,6 +86,8 @@ def _read_run(source: Path) -> dict:
     try:
         config = json.loads((source / "config.json").read_text())
         task, agent = config["task"], config["agent"]
+        if not (isinstance(task, str) and isinstance(agent, str)):
+            raise TypeError(f"task {task!r} and agent {agent!r} must be names")
     except (json.JSONDecodeError, KeyError, TypeError) as err:
         raise CollectError(f"{source}/config.json: not a trainer config ({err})") from err
     with open(source / "metrics.csv") as f:
@@ -150,8 +153,8 @@ def collect_run(
         raise CollectError(
             f"--experiment {experiment!r}: allowed are lower-case letters, digits, '.' and '-'"
         )
-    if not wall_s > 0:
-        raise CollectError(f"--wall {wall_s}: the command's wall seconds, a number > 0")
+    if not (wall_s > 0 and math.isfinite(wall_s)):
+        raise CollectError(f"--wall {wall_s}: the command's wall seconds, a finite number > 0")
     if not command.strip():
         raise CollectError("--command is empty: give the exact device command that ran")
     run = _read_run(source)
@@ -160,7 +163,16 @@ def collect_run(
     exp_dir = results / experiment
     raw = exp_dir / "raw" / key
     manifest_path = exp_dir / "manifest.json"
-    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else None
+    manifest = None
+    if manifest_path.exists():
+        try:
+            manifest = json.loads(manifest_path.read_text())
+            if not isinstance(manifest.get("runs", {}), dict):
+                raise TypeError("'runs' is not an object")
+        except (json.JSONDecodeError, AttributeError, TypeError) as err:
+            raise CollectError(
+                f"{manifest_path}: not an experiment manifest ({err}); fix or move it"
+            ) from err
     known = manifest is not None and key in manifest.get("runs", {})
     if (raw.exists() or known) and not replace:
         raise CollectError(f"{key} is already collected in {exp_dir}; pass --replace to redo it")

@@ -4,6 +4,7 @@ bad input refused with a clear error."""
 
 import csv
 import json
+import shutil
 import tarfile
 from pathlib import Path
 
@@ -116,6 +117,12 @@ def test_bad_input_is_refused_with_what_is_allowed(tmp_path, capsys):
     wall0 = [*base]
     wall0[wall0.index("500")] = "0"
     refused([str(source), "--variant", "dense", *wall0], "--wall 0.0")
+    wall0[wall0.index("0")] = "inf"
+    refused([str(source), "--variant", "dense", *wall0], "a finite number > 0")
+    (tmp_path / "results" / "table1-gpu").mkdir(parents=True)
+    (tmp_path / "results" / "table1-gpu" / "manifest.json").write_text("{not json")
+    refused([str(source), "--variant", "dense", *base], "not an experiment manifest")
+    shutil.rmtree(tmp_path / "results")
     (source / "latents.tgz").write_bytes(b"not a tar")  # fails after the copy has begun
     refused([str(source), "--variant", "dense", *base], "experiments.latent_stats failed")
     assert not (tmp_path / "results" / "table1-gpu" / "raw" / "antmaze-dense-hlps").exists()

@@ -856,11 +856,17 @@ class HLPSAgent:
         env, start = replay.sample_indices(buffer, key, size, window=span)
         items = replay.gather(buffer, env, start[:, None] + jnp.arange(span - t, span))
         last = jax.tree.map(lambda x: x[:, -1], items)
+        z_now = None
         if cfg.relabel_latents:
             flags = jnp.concatenate([items.done[:, 1:-1], jnp.zeros((size, min(1, t - 1)))], -1)
-            z_next, _ = self.window_latent(
-                state.encoder_params, state.gp, items.state[:, 1:], flags, last.next_state
-            )
+            prefix, target = items.state[:, 1:], last.next_state
+            if cfg.relative_low_goal:  # s_t's window as well (its t − 1 stored predecessors),
+                # stacked in front of s_{t+1}'s: one posterior call for both
+                prefix = jnp.stack([items.state[:, :-1], prefix])
+                flags = jnp.stack([items.done[:, :-1], flags])
+                target = jnp.stack([last.state, target])
+            z, _ = self.window_latent(state.encoder_params, state.gp, prefix, flags, target)
+            z_now, z_next = (z[0], z[1]) if cfg.relative_low_goal else (None, z)
         else:
             z_next = last.z_next
         if cfg.rebase_subgoals:
@@ -868,15 +874,6 @@ class HLPSAgent:
         else:
             subgoal = last.subgoal
         reward = -safe_norm(z_next - subgoal)
-        z_now = None
-        if cfg.relative_low_goal:  # s_t's window: the t − 1 stored states before it
-            z_now, _ = self.window_latent(
-                state.encoder_params,
-                state.gp,
-                items.state[:, :-1],
-                items.done[:, :-1],
-                last.state,
-            )
         return Transition(
             obs=self.low_input(last.state, subgoal, z_now),
             action=last.action,
