@@ -149,6 +149,70 @@ def test_hiro_keeps_the_action_of_segments_no_longer_in_the_buffer(hiro):
     assert float(changed) == 0.0
 
 
+def test_hiro_relabel_offsets_hlps_subgoals_in_the_window_latent():
+    """With HLPS's GP latent the achieved offset is z(s_{t+len}) − z(s_t) in window latents
+    (the latent its subgoals are built on), read from the low buffer with each state's
+    stored predecessors and episode-end flags, not the encoder's f of the item's obs."""
+    agent = make_agent("hlps", correction="hiro")
+    assert agent.config.uses_gp and agent.config.window == 2
+    state = agent.create(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(3)
+    k, b, s = agent.config.k, 4, agent.state_size
+    start = 2  # the segment's first write; write 1 is its stored predecessor
+    length = start + k
+    states = rng.uniform(-3, 3, (b, length + 1, s)).astype(np.float32)
+    done = np.zeros((b, length))
+    done[1, start - 1] = 1.0  # env 1's segment starts an episode: no predecessor in s_t's window
+    seg_len = np.array([4, 3, 2, 4])
+    last = start + seg_len - 1
+    env = jnp.arange(b)
+    window = jax.jit(agent.window_latent)
+    z_first, _ = window(
+        state.encoder_params,
+        state.gp,
+        jnp.asarray(states[:, start - 1 : start]),
+        jnp.asarray(done[:, start - 1 : start]),
+        jnp.asarray(states[:, start]),
+    )
+    z_end, _ = window(
+        state.encoder_params,
+        state.gp,
+        jnp.asarray(states[env, last][:, None]),
+        jnp.zeros((b, 1)),
+        jnp.asarray(states[env, last + 1]),
+    )
+    offset = np.clip(np.asarray(z_end - z_first), -3.0, 3.0)
+    goal = np.asarray(z_first) + offset
+    seg = states[:, start : start + k]
+    low_obs = agent.low_input(jnp.asarray(seg), jnp.broadcast_to(goal[:, None], (b, k, 2)))
+    actions = np.asarray(sac.act(state.low, low_obs, jax.random.PRNGKey(1), True))
+    actions = np.where(np.arange(k)[None, :, None] < seg_len[:, None, None], actions, 5.0)
+    full = np.concatenate([np.zeros((b, start, actions.shape[-1])), actions], 1)
+    buf = fill(low_items(states, full, done), capacity=length)
+    zeros_goal = np.zeros((b, agent.goal_dim), np.float32)
+    items = HighItem(
+        obs=jnp.asarray(np.concatenate([states[:, start], zeros_goal], -1)),
+        action=jnp.full((b, 2), -2.5),
+        reward=jnp.zeros(b),
+        next_obs=jnp.asarray(np.concatenate([states[env, last + 1], zeros_goal], -1)),
+        discount=jnp.ones(b),
+        seg_start=jnp.full(b, start, jnp.int32),
+        seg_len=jnp.asarray(seg_len, jnp.int32),
+    )
+    got_first, got_end = jax.jit(agent.segment_latents)(state, buf, env, items)
+    np.testing.assert_allclose(np.asarray(got_first), np.asarray(z_first), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(got_end), np.asarray(z_end), atol=1e-5)
+    chosen, changed = jax.jit(agent.hiro_relabel)(
+        state, buf, env, items, jax.random.PRNGKey(2), length
+    )
+    np.testing.assert_allclose(np.asarray(chosen), offset, atol=1e-5)
+    assert float(changed) == 1.0
+    # The encoder's f gives another offset: the test tells the two latents apart.
+    f = agent.encode(state.encoder_params, jnp.asarray(states[env, last + 1]))
+    f0 = agent.encode(state.encoder_params, jnp.asarray(states[:, start]))
+    assert np.max(np.abs(np.clip(np.asarray(f - f0), -3, 3) - offset)) > 1e-3
+
+
 # --- HRAC ------------------------------------------------------------------------------
 def test_hrac_adjacency_marks_cells_within_k_steps_of_one_episode():
     agent = make_agent("hrac")

@@ -1000,7 +1000,11 @@ class HLPSAgent:
 
         Candidates (``correction_candidates`` in all): the stored action, the achieved offset
         ``z(s_{t+k}) − z(s_t)``, and samples from ``N(offset, (½·range)²)``, clipped to the
-        action box. The winner maximises the low level's log-likelihood of the segment's
+        action box. z is the subgoal space's own latent under the current parameters: x, y,
+        the encoder's f, or for the GP methods the window latents of
+        :meth:`segment_latents`, the latent a subgoal is built on (f alone would be the
+        window posterior's shrinkage of it off, ≈ 7 % at the GP's initial parameters and
+        raw Ant distances). The winner maximises the low level's log-likelihood of the segment's
         stored actions under its deterministic policy, ``−Σ_i ‖a_i − μ(s_i, g̃)‖²`` (actions
         are already in [−1, 1]), with ``g̃ = clip(z(s_t) + ã, ±subgoal_range)`` held over the
         segment (the absolute subgoal: HIRO's goal transition ``s + g − s'`` keeps exactly
@@ -1015,8 +1019,12 @@ class HLPSAgent:
         steps = jax.tree.map(lambda buf: buf[env[:, None], cols], low_buffer.data)
         mask = (jnp.arange(k)[None] < items.seg_len[:, None]).astype(jnp.float32)
         stored = writes - items.seg_start <= low_buffer.size
-        z0 = self.latent(state.encoder_params, self.state_of(items.obs))
-        offset = self.latent(state.encoder_params, self.state_of(items.next_obs)) - z0
+        if cfg.uses_gp:
+            z0, z_end = self.segment_latents(state, low_buffer, env, items)
+        else:
+            z0 = self.latent(state.encoder_params, self.state_of(items.obs))
+            z_end = self.latent(state.encoder_params, self.state_of(items.next_obs))
+        offset = z_end - z0
         r = cfg.high_action_range
         noise = 0.5 * r * jax.random.normal(key, (cfg.correction_candidates - 2, b, d))
         cands = jnp.concatenate([items.action[None], offset[None], offset[None] + noise])
@@ -1032,6 +1040,35 @@ class HLPSAgent:
         best = jnp.where(stored, jnp.argmax(score, axis=0), 0)
         chosen = jnp.take_along_axis(cands, best[None, :, None], axis=0)[0]
         return chosen, jnp.mean(best != 0)
+
+    def segment_latents(self, state: HLPSState, low_buffer: replay.ReplayState, env, items):
+        """Window latents (Eq. batch, current φ and GP) of the first and the last state of
+        the segments ``items`` (``HighItem`` leaves ``[B, ...]`` of envs ``env [B]``), built
+        from the low buffer as the low level's rewards are: ``s_t`` at write ``seg_start``
+        with its T − 1 stored predecessors, and ``s_{t+len}``, the ``next_state`` of the
+        segment's last step, with the T − 1 states before it. Episode ends among the
+        predecessors leave them out of the window (``done`` flags). One posterior call for
+        both. The run's very first segment has no predecessors stored; its window then
+        reaches unwritten rows, a negligible error for one segment per env.
+
+        Returns ``(z_first [B, d], z_end [B, d])``."""
+        t, cap = self.config.window, low_buffer.capacity
+        data = low_buffer.data
+
+        def take(field, cols):
+            return getattr(data, field)[env[:, None], cols % cap]
+
+        first = items.seg_start[:, None] + jnp.arange(-t + 1, 1)  # [B, T]: s_t last
+        last = items.seg_start + items.seg_len - 1  # the segment's last step
+        end = last[:, None] + jnp.arange(-t + 1, 1)  # [B, T]
+        s_first, s_end = take("state", first), take("state", end)
+        d_first, d_end = take("done", first), take("done", end)
+        no_end = jnp.zeros((env.shape[0], min(1, t - 1)))  # s_last's next is in its episode
+        prefix = jnp.stack([s_first[:, :-1], s_end[:, 1:]])
+        flags = jnp.stack([d_first[:, :-1], jnp.concatenate([d_end[:, 1:-1], no_end], -1)])
+        target = jnp.stack([s_first[:, -1], data.next_state[env, last % cap]])
+        z, _ = self.window_latent(state.encoder_params, state.gp, prefix, flags, target)
+        return z[0], z[1]
 
     def mark_adjacency(self, adjacency: AdjacencyState, buffer: replay.ReplayState):
         """HRAC's adjacency from the newest step of every env: its cell and the cells of the
