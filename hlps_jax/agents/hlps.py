@@ -1002,9 +1002,9 @@ class HLPSAgent:
         ``z(s_{t+k}) − z(s_t)``, and samples from ``N(offset, (½·range)²)``, clipped to the
         action box. z is the subgoal space's own latent under the current parameters: x, y,
         the encoder's f, or for the GP methods the window latents of
-        :meth:`segment_latents`, the latent a subgoal is built on (f alone would be the
-        window posterior's shrinkage of it off, ≈ 7 % at the GP's initial parameters and
-        raw Ant distances). The winner maximises the low level's log-likelihood of the segment's
+        :meth:`segment_latents`, the latent a subgoal is built on (f differs from it by the
+        window posterior's shrinkage, ≈ 7 % at the GP's initial parameters and raw Ant
+        distances). The winner maximises the low level's log-likelihood of the segment's
         stored actions under its deterministic policy, ``−Σ_i ‖a_i − μ(s_i, g̃)‖²`` (actions
         are already in [−1, 1]), with ``g̃ = clip(z(s_t) + ã, ±subgoal_range)`` held over the
         segment (the absolute subgoal: HIRO's goal transition ``s + g − s'`` keeps exactly
