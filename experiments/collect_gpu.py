@@ -18,7 +18,8 @@ Steps:
    ``latents.png`` there, with the task's fixed eval goal and the run's k;
 4. add the run to ``manifest.json`` (wall seconds, env steps per seed reached, the device
    command, the trainer command, the card, the time and the commit the run was made at),
-   creating the manifest for a new experiment;
+   creating the manifest for a new experiment; its device line names every run's card
+   (:func:`cards_of`);
 5. rebuild ``runs.csv`` from every run in the manifest (:func:`experiments.paper.collect`)
    and, unless ``--no-figures``, run :mod:`experiments.figures`.
 
@@ -210,6 +211,7 @@ def collect_run(
         "timestamp": now,
         "commit": commit,
     }
+    manifest.setdefault("environment", {})["device_kind"] = cards_of(manifest["runs"])
     exp_dir.mkdir(parents=True, exist_ok=True)
     tmp = manifest_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
@@ -219,6 +221,13 @@ def collect_run(
     rows = paper.collect(runs, exp_dir / "raw", exp_dir)
     log(f"{key}: {run['steps']} env steps per seed on {run['card']}; runs.csv has {rows} rows")
     return key
+
+
+def cards_of(runs: dict) -> str:
+    """The experiment's device line from its runs' cards, in order of first appearance: the
+    card when all runs share it, else ``"A / B (each run names its card)"``."""
+    cards = list(dict.fromkeys(entry.get("device_kind", "unknown") for entry in runs.values()))
+    return cards[0] if len(cards) == 1 else " / ".join(cards) + " (each run names its card)"
 
 
 def main(argv=None) -> int:
