@@ -151,66 +151,75 @@ def test_hiro_keeps_the_action_of_segments_no_longer_in_the_buffer(hiro):
 
 def test_hiro_relabel_offsets_hlps_subgoals_in_the_window_latent():
     """With HLPS's GP latent the achieved offset is z(s_{t+len}) − z(s_t) in window latents
-    (the latent its subgoals are built on), read from the low buffer with each state's
+    (the latent its subgoals are built on), read from a wrapped low buffer with each state's
     stored predecessors and episode-end flags, not the encoder's f of the item's obs."""
-    agent = make_agent("hlps", correction="hiro")
-    assert agent.config.uses_gp and agent.config.window == 2
+    agent = make_agent("hlps", correction="hiro", window=3)
+    assert agent.config.uses_gp
     state = agent.create(jax.random.PRNGKey(0))
     rng = np.random.default_rng(3)
     k, b, s = agent.config.k, 4, agent.state_size
-    start = 2  # the segment's first write; write 1 is its stored predecessor
-    length = start + k
-    states = rng.uniform(-3, 3, (b, length + 1, s)).astype(np.float32)
-    done = np.zeros((b, length))
-    done[1, start - 1] = 1.0  # env 1's segment starts an episode: no predecessor in s_t's window
+    pad, lead = 3, 3  # writes overwritten by the wrap; stored writes before the segment
+    writes = pad + lead + k
+    seg = pad + lead  # the segment's first write
+    states = rng.uniform(-3, 3, (b, writes + 1, s)).astype(np.float32)  # state of write w
+    done = np.zeros((b, writes))
+    done[1, seg - 1] = 1.0  # env 1's segment starts an episode: no predecessor
+    done[2, seg - 2] = 1.0  # env 2: one predecessor, the older one is another episode's
     seg_len = np.array([4, 3, 2, 4])
-    last = start + seg_len - 1
+    last = seg + seg_len - 1
+    done[[1, 2], last[[1, 2]]] = 1.0  # short segments end with their episode
+    done[0, last[0] - 1] = 1.0  # env 0: the end window's older predecessor is cut off
     env = jnp.arange(b)
     window = jax.jit(agent.window_latent)
-    z_first, _ = window(
-        state.encoder_params,
-        state.gp,
-        jnp.asarray(states[:, start - 1 : start]),
-        jnp.asarray(done[:, start - 1 : start]),
-        jnp.asarray(states[:, start]),
-    )
-    z_end, _ = window(
-        state.encoder_params,
-        state.gp,
-        jnp.asarray(states[env, last][:, None]),
-        jnp.zeros((b, 1)),
-        jnp.asarray(states[env, last + 1]),
-    )
-    offset = np.clip(np.asarray(z_end - z_first), -3.0, 3.0)
-    goal = np.asarray(z_first) + offset
-    seg = states[:, start : start + k]
-    low_obs = agent.low_input(jnp.asarray(seg), jnp.broadcast_to(goal[:, None], (b, k, 2)))
+
+    def latents(prefix_writes, flags, target):
+        prefix = jnp.asarray(states[env[:, None], prefix_writes])
+        flags = jnp.asarray(flags, jnp.float32)
+        z, _ = window(state.encoder_params, state.gp, prefix, flags, jnp.asarray(target))
+        return np.asarray(z)
+
+    before = seg + np.arange(-2, 0)[None].repeat(b, 0)  # s_t's two predecessors
+    z_first = latents(before, done[env[:, None], before], states[:, seg])
+    end = last[:, None] + np.arange(-1, 1)  # s_{t+len}'s: the segment's last two states
+    end_flags = np.stack([done[np.arange(b), last - 1], np.zeros(b)], -1)
+    z_end = latents(end, end_flags, states[np.arange(b), last + 1])
+    offset = np.clip(z_end - z_first, -3.0, 3.0)
+    goal = z_first + offset
+    low_obs = agent.low_input(jnp.asarray(states[:, seg : seg + k]),
+                              jnp.broadcast_to(goal[:, None], (b, k, 2)))  # fmt: skip
     actions = np.asarray(sac.act(state.low, low_obs, jax.random.PRNGKey(1), True))
     actions = np.where(np.arange(k)[None, :, None] < seg_len[:, None, None], actions, 5.0)
-    full = np.concatenate([np.zeros((b, start, actions.shape[-1])), actions], 1)
-    buf = fill(low_items(states, full, done), capacity=length)
+    full = np.concatenate([np.zeros((b, seg, actions.shape[-1])), actions], 1)
+    buf = fill(low_items(states, full, done), capacity=lead + k)  # the first pad writes gone
     zeros_goal = np.zeros((b, agent.goal_dim), np.float32)
     items = HighItem(
-        obs=jnp.asarray(np.concatenate([states[:, start], zeros_goal], -1)),
+        obs=jnp.asarray(np.concatenate([states[:, seg], zeros_goal], -1)),
         action=jnp.full((b, 2), -2.5),
         reward=jnp.zeros(b),
-        next_obs=jnp.asarray(np.concatenate([states[env, last + 1], zeros_goal], -1)),
+        next_obs=jnp.asarray(np.concatenate([states[np.arange(b), last + 1], zeros_goal], -1)),
         discount=jnp.ones(b),
-        seg_start=jnp.full(b, start, jnp.int32),
+        seg_start=jnp.full(b, seg, jnp.int32),
         seg_len=jnp.asarray(seg_len, jnp.int32),
     )
-    got_first, got_end = jax.jit(agent.segment_latents)(state, buf, env, items)
-    np.testing.assert_allclose(np.asarray(got_first), np.asarray(z_first), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(got_end), np.asarray(z_end), atol=1e-5)
+    segment = jax.jit(agent.segment_latents)
+    got_first, got_end = segment(state, buf, env, items, writes)
+    np.testing.assert_allclose(np.asarray(got_first), z_first, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(got_end), z_end, atol=1e-5)
     chosen, changed = jax.jit(agent.hiro_relabel)(
-        state, buf, env, items, jax.random.PRNGKey(2), length
+        state, buf, env, items, jax.random.PRNGKey(2), writes
     )
     np.testing.assert_allclose(np.asarray(chosen), offset, atol=1e-5)
     assert float(changed) == 1.0
     # The encoder's f gives another offset: the test tells the two latents apart.
-    f = agent.encode(state.encoder_params, jnp.asarray(states[env, last + 1]))
-    f0 = agent.encode(state.encoder_params, jnp.asarray(states[:, start]))
+    f = agent.encode(state.encoder_params, jnp.asarray(states[np.arange(b), last + 1]))
+    f0 = agent.encode(state.encoder_params, jnp.asarray(states[:, seg]))
     assert np.max(np.abs(np.clip(np.asarray(f - f0), -3, 3) - offset)) > 1e-3
+
+    # Had three more steps been written, s_t's predecessors would be overwritten (older
+    # than the oldest stored write, seg) and left out, as at an episode start.
+    alone = latents(before, np.ones((b, 2)), states[:, seg])
+    got_first, _ = segment(state, buf, env, items, writes + 3)
+    np.testing.assert_allclose(np.asarray(got_first), alone, atol=1e-5)
 
 
 # --- HRAC ------------------------------------------------------------------------------

@@ -1004,12 +1004,13 @@ class HLPSAgent:
         the encoder's f, or for the GP methods the window latents of
         :meth:`segment_latents`, the latent a subgoal is built on (f differs from it by the
         window posterior's shrinkage, ≈ 7 % at the GP's initial parameters and raw Ant
-        distances). The winner maximises the low level's log-likelihood of the segment's
-        stored actions under its deterministic policy, ``−Σ_i ‖a_i − μ(s_i, g̃)‖²`` (actions
-        are already in [−1, 1]), with ``g̃ = clip(z(s_t) + ã, ±subgoal_range)`` held over the
-        segment (the absolute subgoal: HIRO's goal transition ``s + g − s'`` keeps exactly
-        this point fixed). Segments whose steps are no longer in the low buffer
-        (``writes − seg_start > size``) keep their action.
+        distances: docs/methods.md, HIRO). The winner maximises the low level's
+        log-likelihood of the segment's stored actions under its deterministic policy,
+        ``−Σ_i ‖a_i − μ(s_i, g̃)‖²`` (actions are already in [−1, 1]), with
+        ``g̃ = clip(z(s_t) + ã, ±subgoal_range)`` held over the segment (the absolute
+        subgoal: HIRO's goal transition ``s + g − s'`` keeps exactly this point fixed).
+        Segments whose steps are no longer in the low buffer (``writes − seg_start > size``)
+        keep their action.
 
         Returns ``(actions [B, d], changed [] fraction of relabelled transitions)``.
         """
@@ -1020,7 +1021,7 @@ class HLPSAgent:
         mask = (jnp.arange(k)[None] < items.seg_len[:, None]).astype(jnp.float32)
         stored = writes - items.seg_start <= low_buffer.size
         if cfg.uses_gp:
-            z0, z_end = self.segment_latents(state, low_buffer, env, items)
+            z0, z_end = self.segment_latents(state, low_buffer, env, items, writes)
         else:
             z0 = self.latent(state.encoder_params, self.state_of(items.obs))
             z_end = self.latent(state.encoder_params, self.state_of(items.next_obs))
@@ -1041,32 +1042,37 @@ class HLPSAgent:
         chosen = jnp.take_along_axis(cands, best[None, :, None], axis=0)[0]
         return chosen, jnp.mean(best != 0)
 
-    def segment_latents(self, state: HLPSState, low_buffer: replay.ReplayState, env, items):
+    def segment_latents(self, state: HLPSState, low_buffer: replay.ReplayState, env, items, writes):
         """Window latents (Eq. batch, current φ and GP) of the first and the last state of
         the segments ``items`` (``HighItem`` leaves ``[B, ...]`` of envs ``env [B]``), built
         from the low buffer as the low level's rewards are: ``s_t`` at write ``seg_start``
         with its T − 1 stored predecessors, and ``s_{t+len}``, the ``next_state`` of the
         segment's last step, with the T − 1 states before it. Episode ends among the
-        predecessors leave them out of the window (``done`` flags). One posterior call for
-        both. The run's very first segment has no predecessors stored; its window then
-        reaches unwritten rows, a negligible error for one segment per env.
+        predecessors leave them out of the window (``done`` flags), and so do predecessors
+        older than the oldest stored write (``writes`` items written per env, the buffer
+        holding the last ``size``): never written, or overwritten. One posterior call for
+        both.
 
         Returns ``(z_first [B, d], z_end [B, d])``."""
         t, cap = self.config.window, low_buffer.capacity
         data = low_buffer.data
+        oldest = writes - low_buffer.size
 
         def take(field, cols):
             return getattr(data, field)[env[:, None], cols % cap]
 
-        first = items.seg_start[:, None] + jnp.arange(-t + 1, 1)  # [B, T]: s_t last
+        def ended(cols):  # 1 where the window must stop: an episode end, or not stored
+            return jnp.maximum(take("done", cols), (cols < oldest).astype(jnp.float32))
+
+        first = items.seg_start[:, None] + jnp.arange(-t + 1, 0)  # s_t's predecessors
         last = items.seg_start + items.seg_len - 1  # the segment's last step
-        end = last[:, None] + jnp.arange(-t + 1, 1)  # [B, T]
-        s_first, s_end = take("state", first), take("state", end)
-        d_first, d_end = take("done", first), take("done", end)
+        end = last[:, None] + jnp.arange(-t + 2, 1)  # s_{t+len}'s predecessors (to s_last)
         no_end = jnp.zeros((env.shape[0], min(1, t - 1)))  # s_last's next is in its episode
-        prefix = jnp.stack([s_first[:, :-1], s_end[:, 1:]])
-        flags = jnp.stack([d_first[:, :-1], jnp.concatenate([d_end[:, 1:-1], no_end], -1)])
-        target = jnp.stack([s_first[:, -1], data.next_state[env, last % cap]])
+        prefix = jnp.stack([take("state", first), take("state", end)])
+        flags = jnp.stack([ended(first), jnp.concatenate([ended(end[:, :-1]), no_end], -1)])
+        target = jnp.stack(
+            [data.state[env, items.seg_start % cap], data.next_state[env, last % cap]]
+        )
         z, _ = self.window_latent(state.encoder_params, state.gp, prefix, flags, target)
         return z[0], z[1]
 
