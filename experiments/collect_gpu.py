@@ -211,7 +211,10 @@ def collect_run(
         "timestamp": now,
         "commit": commit,
     }
-    manifest.setdefault("environment", {})["device_kind"] = cards_of(manifest["runs"])
+    environment = manifest.setdefault("environment", {})
+    environment["device_kind"] = cards_of(
+        manifest["runs"], environment.get("device_kind", "unknown")
+    )
     exp_dir.mkdir(parents=True, exist_ok=True)
     tmp = manifest_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
@@ -223,11 +226,19 @@ def collect_run(
     return key
 
 
-def cards_of(runs: dict) -> str:
+EACH = " (each run names its card)"
+
+
+def cards_of(runs: dict, before: str = "unknown") -> str:
     """The experiment's device line from its runs' cards, in order of first appearance: the
-    card when all runs share it, else ``"A / B (each run names its card)"``."""
-    cards = list(dict.fromkeys(entry.get("device_kind", "unknown") for entry in runs.values()))
-    return cards[0] if len(cards) == 1 else " / ".join(cards) + " (each run names its card)"
+    card when all runs share it, else ``"A / B (each run names its card)"``. A run without a
+    ``device_kind`` (the CPU experiments') counts as the line's previous devices ``before``."""
+    legacy = before.removesuffix(EACH).split(" / ")
+    cards = [
+        c for e in runs.values() for c in ([e["device_kind"]] if "device_kind" in e else legacy)
+    ]
+    cards = list(dict.fromkeys(cards))
+    return cards[0] if len(cards) == 1 else " / ".join(cards) + EACH
 
 
 def main(argv=None) -> int:

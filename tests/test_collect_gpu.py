@@ -105,6 +105,19 @@ def test_a_run_is_copied_summarised_and_added_to_the_manifest(tmp_path):
     assert len(runs_csv(exp)) == 10
 
 
+def test_the_device_line_names_every_card_once():
+    h200, h100 = {"device_kind": "NVIDIA H200"}, {"device_kind": "NVIDIA H100 80GB HBM3"}
+    assert collect_gpu.cards_of({"a": h200, "b": h200}) == "NVIDIA H200"
+    both = "NVIDIA H100 80GB HBM3 / NVIDIA H200 (each run names its card)"
+    assert collect_gpu.cards_of({"a": h100, "b": h200, "c": h100}) == both
+    # runs without a card (CPU experiments) keep the line's earlier devices
+    assert collect_gpu.cards_of({"a": {}, "b": {}}, "cpu") == "cpu"
+    assert collect_gpu.cards_of({"a": {}, "b": h200}, "cpu") == (
+        "cpu / NVIDIA H200 (each run names its card)"
+    )
+    assert collect_gpu.cards_of({"a": {}, "b": h200}, both) == both
+
+
 def test_bad_input_is_refused_with_what_is_allowed(tmp_path, capsys):
     source = fake_run(tmp_path / "out")
     base = ["--experiment", "table1-gpu", "--wall", "500", "--command", "bash x.sh"]
