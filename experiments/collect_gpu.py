@@ -95,7 +95,7 @@ def _read_run(source: Path) -> dict:
         rows = list(csv.DictReader(f))
     try:
         steps = max(int(float(r["env_steps"])) for r in rows)
-    except (KeyError, ValueError, TypeError) as err:  # no rows, or no env_steps column
+    except (KeyError, ValueError, TypeError, OverflowError) as err:  # none, or not a count
         raise CollectError(f"{source}/metrics.csv: no evaluation rows ({err!r})") from err
     gpu_lines = (source / "gpu.txt").read_text().splitlines()
     card = gpu_lines[0].split(",")[0].strip() if gpu_lines else ""
@@ -168,8 +168,12 @@ def collect_run(
     if manifest_path.exists():
         try:
             manifest = json.loads(manifest_path.read_text())
-            if not isinstance(manifest.get("runs", {}), dict):
+            runs = manifest.get("runs", {})
+            if not isinstance(runs, dict):
                 raise TypeError("'runs' is not an object")
+            for name, entry in runs.items():
+                if not isinstance(entry, dict) or not isinstance(entry.get("device_kind", ""), str):
+                    raise TypeError(f"run {name!r} is not an object with a device_kind name")
         except (json.JSONDecodeError, AttributeError, TypeError) as err:
             raise CollectError(
                 f"{manifest_path}: not an experiment manifest ({err}); fix or move it"

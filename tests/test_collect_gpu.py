@@ -140,11 +140,16 @@ def test_bad_input_is_refused_with_what_is_allowed(tmp_path, capsys):
     (tmp_path / "results" / "table1-gpu").mkdir(parents=True)
     (tmp_path / "results" / "table1-gpu" / "manifest.json").write_text("{not json")
     refused([str(source), "--variant", "dense", *base], "not an experiment manifest")
+    (tmp_path / "results" / "table1-gpu" / "manifest.json").write_text('{"runs": {"a": 3}}')
+    refused([str(source), "--variant", "dense", *base], "run 'a' is not an object")
     shutil.rmtree(tmp_path / "results")
     (source / "latents.tgz").write_bytes(b"not a tar")  # fails after the copy has begun
     refused([str(source), "--variant", "dense", *base], "experiments.latent_stats failed")
     assert not (tmp_path / "results" / "table1-gpu" / "raw" / "antmaze-dense-hlps").exists()
     assert not (tmp_path / "results" / "table1-gpu" / "manifest.json").exists()
+    (source / "latents.tgz").unlink()
+    (source / "metrics.csv").write_text("env_steps,seed\ninf,0\n")  # was a traceback
+    refused([str(source), "--variant", "dense", *base], "no evaluation rows")
     (source / "metrics.csv").unlink()
     refused([str(source), "--variant", "dense", *base], "missing metrics.csv")
 
