@@ -31,7 +31,10 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   median walk over k steps is σ·√(2k·ln 2) (0.83 at σ 0.1, k 50), the median of a Rayleigh
   law of scale σ√k. In the 10 × 1 024 Push run with the cap (0f, docs/gpu-notes.md)
   ``segment_walk`` stayed at 0.8–1.2 while ``first_walk`` rose from 0.8 to 3.3 (means over
-  seeds).
+  seeds). ``first_walk_fixed`` and ``first_walk_random`` are the same median over the
+  fixed-goal and the random-goal episodes alone. In a maze they can part: on the U-maze
+  (0r) the fixed goal (0, 8) lies behind the wall of the start corridor, and its first
+  segment walked 1.1 where the random goals' walked 2.3–2.7.
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -136,7 +139,10 @@ def stats(
         row["segment_travel"] = float(np.median(np.linalg.norm(z1 - z0, axis=-1)))
         row["segment_walk"] = float(np.median(np.linalg.norm(xy[ends] - xy[starts], axis=-1)))
         row["segment_progress"] = float(np.median(asked - np.linalg.norm(g0 - z1, axis=-1)))
-        row["first_walk"] = float(np.median(np.linalg.norm(xy[k - 1] - xy[0], axis=-1)))
+        first = np.linalg.norm(xy[k - 1] - xy[0], axis=-1)  # [2E]
+        row["first_walk"] = float(np.median(first))
+        row["first_walk_fixed"] = float(np.median(first[:e]))
+        row["first_walk_random"] = float(np.median(first[e:]))
     if goal is not None:
         row["closest_goal"] = float(np.linalg.norm(xy[:, :e] - goal, axis=-1).min())
     return row

@@ -171,6 +171,14 @@ def test_first_walk_sees_the_walk_that_standing_segments_hide():
     row = latent_stats.stats({"z": xy, "subgoal": xy, "xy": xy}, goal=None, k=k)
     assert row["segment_walk"] == 0.0
     assert row["first_walk"] == pytest.approx(0.8 * (k - 1))
+    # the fixed-goal half (episodes [:E]) stands, the random half walks: each half its own
+    xy[:, :2] = 0.0
+    row = latent_stats.stats({"z": xy, "subgoal": xy, "xy": xy}, goal=None, k=k)
+    assert (row["first_walk_fixed"], row["first_walk_random"]) == (0.0, pytest.approx(3.2))
+    xy[:, 1, 0] = 0.1 * walk  # one fixed-goal episode walks a little: the fixed median moves
+    row = latent_stats.stats({"z": xy, "subgoal": xy, "xy": xy}, goal=None, k=k)
+    assert row["first_walk_fixed"] == pytest.approx(0.16)
+    assert row["first_walk_random"] == pytest.approx(3.2)
     sigma, rng = 0.1, np.random.default_rng(0)
     noise = np.cumsum(sigma * rng.standard_normal((steps, 2000, 2)), axis=0)
     row = latent_stats.stats({"z": noise, "subgoal": noise, "xy": noise}, goal=None, k=k)
