@@ -33,8 +33,8 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   ``segment_walk`` stayed at 0.8–1.2 while ``first_walk`` rose from 0.8 to 3.3 (means over
   seeds). ``first_walk_fixed`` and ``first_walk_random`` are the same median over the
   fixed-goal and the random-goal episodes alone. In a maze they can part: on the U-maze
-  (0r) the fixed goal (0, 8) lies behind the wall of the start corridor, and its first
-  segment walked 1.1 where the random goals' walked 2.3–2.7.
+  (0r) the fixed goal (0, 8) lies behind the wall of the start corridor, and at 301 k its
+  first segment walked 1.8 where the random goals' walked 2.3 (means over seeds).
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
