@@ -115,6 +115,11 @@ def stats(
         raise ValueError(
             f"z, subgoal, xy must all be [T, 2E, 2]; got {z.shape}, {g.shape}, {xy.shape}"
         )
+    if xy.shape[1] < 2 or xy.shape[1] % 2:
+        raise ValueError(
+            f"z, subgoal, xy need an even number of episodes >= 2 (E fixed-goal, then E "
+            f"random-goal ones); got {xy.shape[1]}"
+        )
     e = xy.shape[1] // 2
     walk = np.linalg.norm(xy - xy[:1], axis=-1)  # [T, 2E]
     flat_z = z.reshape(-1, z.shape[-1])

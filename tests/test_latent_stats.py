@@ -179,6 +179,10 @@ def test_first_walk_sees_the_walk_that_standing_segments_hide():
     row = latent_stats.stats({"z": xy, "subgoal": xy, "xy": xy}, goal=None, k=k)
     assert row["first_walk_fixed"] == pytest.approx(0.16)
     assert row["first_walk_random"] == pytest.approx(3.2)
+    for episodes in (1, 3):  # no fixed / random halves to split: refused, not mis-split
+        odd = xy[:, :episodes]
+        with pytest.raises(ValueError, match="even number of episodes >= 2"):
+            latent_stats.stats({"z": odd, "subgoal": odd, "xy": odd}, goal=None, k=k)
     sigma, rng = 0.1, np.random.default_rng(0)
     noise = np.cumsum(sigma * rng.standard_normal((steps, 2000, 2)), axis=0)
     row = latent_stats.stats({"z": noise, "subgoal": noise, "xy": noise}, goal=None, k=k)
