@@ -99,10 +99,12 @@ def _read_run(source: Path) -> dict:
         raise CollectError(f"{source}/metrics.csv: no evaluation rows ({err!r})") from err
     gpu_lines = (source / "gpu.txt").read_text().splitlines()
     card = gpu_lines[0].split(",")[0].strip() if gpu_lines else ""
-    jax_version = ""
+    jax_version, xla_flags = "", ""
     for line in gpu_lines[1:]:
         if line.startswith("jax "):
             jax_version = line.split()[1]
+        elif line.startswith("XLA_FLAGS="):
+            xla_flags = line.removeprefix("XLA_FLAGS=").strip()
     return {
         "config": config,
         "task": task,
@@ -110,6 +112,7 @@ def _read_run(source: Path) -> dict:
         "steps": steps,
         "card": card or "unknown",
         "jax": jax_version,
+        "xla_flags": xla_flags,
         "trainer_command": (source / "command.txt").read_text().strip(),
     }
 
@@ -215,6 +218,8 @@ def collect_run(
         "timestamp": now,
         "commit": commit,
     }
+    if run["xla_flags"]:  # the caller's, when set (XLA's defaults otherwise)
+        manifest["runs"][key]["xla_flags"] = run["xla_flags"]
     environment = manifest.setdefault("environment", {})
     environment["device_kind"] = cards_of(
         manifest["runs"], environment.get("device_kind", "unknown")

@@ -18,7 +18,9 @@ RESULTS = Path(__file__).resolve().parents[1] / "results"
 T = 6  # steps per saved evaluation episode
 
 
-def fake_run(root: Path, task="antmaze", steps=(100, 200), seeds=2, card="NVIDIA H200") -> Path:
+def fake_run(
+    root: Path, task="antmaze", steps=(100, 200), seeds=2, card="NVIDIA H200", xla_flags=""
+) -> Path:
     """What run_learning.sh brings back: metrics, config, commands, card, log, latents."""
     root.mkdir(parents=True)
     with open(root / "metrics.csv", "w", newline="") as f:
@@ -30,7 +32,8 @@ def fake_run(root: Path, task="antmaze", steps=(100, 200), seeds=2, card="NVIDIA
     config = {"task": task, "agent": "hlps", "seeds": seeds, "hlps": {"k": 3}}
     (root / "config.json").write_text(json.dumps(config))
     (root / "command.txt").write_text("python3 -m hlps_jax.train --task antmaze\n")
-    (root / "gpu.txt").write_text(f"{card}, 143771 MiB, 580\njax 0.11.2 [CudaDevice(id=0)]\n")
+    gpu = f"{card}, 143771 MiB, 580\njax 0.11.2 [CudaDevice(id=0)]\nXLA_FLAGS={xla_flags}\n"
+    (root / "gpu.txt").write_text(gpu)
     (root / "train.log").write_text("compiled in 1 s\n")
     xy = np.zeros((T, 4, 2))
     xy[:, 2, 1] = 2.0 * np.arange(T)  # a random-goal episode walks 10 along y
@@ -78,6 +81,7 @@ def test_a_run_is_copied_summarised_and_added_to_the_manifest(tmp_path):
     assert entry["command"] == cmd
     assert entry["trainer_command"] == "python3 -m hlps_jax.train --task antmaze"
     assert (entry["device_kind"], entry["commit"]) == ("NVIDIA H200", "abc1234")
+    assert "xla_flags" not in entry  # XLA_FLAGS unset on the device: no key
     rows = runs_csv(exp)
     assert len(rows) == 4
     assert {(r["task"], r["variant"], r["method"]) for r in rows} == {
@@ -86,9 +90,15 @@ def test_a_run_is_copied_summarised_and_added_to_the_manifest(tmp_path):
 
     # a second run joins the first in runs.csv; collecting the first again needs --replace
     # (on another card: the experiment's device line then names both)
-    other = fake_run(tmp_path / "out2", steps=(100, 200, 300), card="NVIDIA H100 80GB HBM3")
+    flags = "--xla_gpu_enable_triton_gemm=false"
+    other = fake_run(tmp_path / "out2", steps=(100, 200, 300), card="NVIDIA H100 80GB HBM3",
+                     xla_flags=flags)  # fmt: skip
     collect_run(other, results, "table3-gpu", "deterministic-n1024-cap2", 500, cmd,
                 commit="abc1234", log=lambda *_: None)  # fmt: skip
+    other_entry = json.loads((exp / "manifest.json").read_text())["runs"][
+        "antmaze-deterministic-n1024-cap2-hlps"
+    ]
+    assert other_entry["xla_flags"] == flags
     assert len(runs_csv(exp)) == 4 + 6
     environment = json.loads((exp / "manifest.json").read_text())["environment"]
     assert environment["device_kind"] == (

@@ -6,7 +6,8 @@
 # some of them (default "default on off"). On 2026-12-24 (H200, N 256) on/off was 2.25 x, and
 # "off" drops XLA's default buffers too, so it is not the baseline for "on"; the default
 # row, added after that run, is: in the same run (thirtieth session, H200, N 256) on/default
-# was 0.93, so the default set stays. The env's step is a chain of small launches at N <= 256
+# was 0.93, and at N 1 (thirty-first session, H100) 0.89, so the default set stays and this
+# item is closed (BENCHMARKS.md). The env's step is a chain of small launches at N <= 256
 # (its latency, not its FLOPs, sets the rate there); a command buffer replays such a chain
 # as one CUDA graph. Highest matmul precision (physics). bench_env records XLA_FLAGS in its JSON.
 # Tags are plain words: a file name with '+' or ',' does not come back from $OUT.

@@ -13,6 +13,8 @@
 # steps, the last 20 with updates: bench_compile's learning starts are 60 x N at this N; one
 # evaluation ~22 s): TASK=antpush N=1024 STEPS=81920 PHASES=flags TAG=autotune BUDGET=440
 # with timeout_s 450.
+# Measured (BENCHMARKS.md): autotune level 0 compiles 0.71 x and trains 0.62 x (H200);
+# FLAG_SETS="default;--xla_gpu_enable_triton_gemm=false" compiles 0.64 x and trains 0.95 x (H100).
 # Usage on the device, from the repo root with .whl carried:  bash experiments/gpu/run_compile.sh
 source "$(dirname "$0")/common.sh"
 export JAX_PLATFORMS=cuda,cpu JAX_DEFAULT_MATMUL_PRECISION=highest

@@ -16,6 +16,9 @@
 #     --variant deterministic-n1024-upd1024 --wall <wall_s> --command '<this command>'
 # (table1-gpu for antpush): the raw run, its latent statistics, the manifest entry, runs.csv
 # and `make figures`.
+# A cold command (no carried .jaxcache for its programs) may prefix
+# XLA_FLAGS=--xla_gpu_enable_triton_gemm=false: 0.64 x the compile, 0.95 x the training rate
+# (BENCHMARKS.md, H100); gpu.txt records XLA_FLAGS and collect_gpu the manifest entry.
 # Usage on the device, from the repo root with .whl carried:
 #   TASK=antmaze NOISE=0.0 UPD=256 bash experiments/gpu/run_learning.sh
 # BUDGET (seconds for the whole command, setup and copy-out included) must stay below the run
