@@ -10,14 +10,17 @@ becomes a raw run, a ``manifest.json`` entry, the experiment's ``runs.csv`` and,
 Steps:
 
 1. check ``FILES_AT``: ``metrics.csv``, ``config.json``, ``command.txt`` (the trainer's
-   command), ``gpu.txt`` (``nvidia-smi``'s card line, then jax's devices) and ``train.log``;
+   command), ``gpu.txt`` (``nvidia-smi``'s card line, then jax's devices, then
+   ``XLA_FLAGS=<the caller's>``; runs before that line existed have two lines) and
+   ``train.log``;
    ``latents.tgz`` is optional;
 2. copy them (not the latents or the compilation cache) to
    ``raw/<task>-<variant>-<method>/`` (task and method from ``config.json``);
 3. with ``latents.tgz``: :mod:`experiments.latent_stats` writes ``latent_stats.json`` and
    ``latents.png`` there, with the task's fixed eval goal and the run's k;
 4. add the run to ``manifest.json`` (wall seconds, env steps per seed reached, the device
-   command, the trainer command, the card, the time and the commit the run was made at),
+   command, the trainer command, the card, the time and the commit the run was made at;
+   ``xla_flags`` too when the caller set ``XLA_FLAGS``),
    creating the manifest for a new experiment; its device line names every run's card
    (:func:`cards_of`);
 5. rebuild ``runs.csv`` from every run in the manifest (:func:`experiments.paper.collect`)

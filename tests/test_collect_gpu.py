@@ -19,7 +19,7 @@ T = 6  # steps per saved evaluation episode
 
 
 def fake_run(
-    root: Path, task="antmaze", steps=(100, 200), seeds=2, card="NVIDIA H200", xla_flags=""
+    root: Path, task="antmaze", steps=(100, 200), seeds=2, card="NVIDIA H200", xla_flags=None
 ) -> Path:
     """What run_learning.sh brings back: metrics, config, commands, card, log, latents."""
     root.mkdir(parents=True)
@@ -32,7 +32,9 @@ def fake_run(
     config = {"task": task, "agent": "hlps", "seeds": seeds, "hlps": {"k": 3}}
     (root / "config.json").write_text(json.dumps(config))
     (root / "command.txt").write_text("python3 -m hlps_jax.train --task antmaze\n")
-    gpu = f"{card}, 143771 MiB, 580\njax 0.11.2 [CudaDevice(id=0)]\nXLA_FLAGS={xla_flags}\n"
+    gpu = f"{card}, 143771 MiB, 580\njax 0.11.2 [CudaDevice(id=0)]\n"
+    if xla_flags is not None:  # common.sh's line since the thirty-first session; None: before
+        gpu += f"XLA_FLAGS={xla_flags}\n"
     (root / "gpu.txt").write_text(gpu)
     (root / "train.log").write_text("compiled in 1 s\n")
     xy = np.zeros((T, 4, 2))
@@ -81,7 +83,7 @@ def test_a_run_is_copied_summarised_and_added_to_the_manifest(tmp_path):
     assert entry["command"] == cmd
     assert entry["trainer_command"] == "python3 -m hlps_jax.train --task antmaze"
     assert (entry["device_kind"], entry["commit"]) == ("NVIDIA H200", "abc1234")
-    assert "xla_flags" not in entry  # XLA_FLAGS unset on the device: no key
+    assert "xla_flags" not in entry  # a two-line gpu.txt (no XLA_FLAGS line): no key
     rows = runs_csv(exp)
     assert len(rows) == 4
     assert {(r["task"], r["variant"], r["method"]) for r in rows} == {
@@ -113,6 +115,15 @@ def test_a_run_is_copied_summarised_and_added_to_the_manifest(tmp_path):
     assert manifest["runs"][key]["wall_s"] == 546 and len(manifest["runs"]) == 2
     assert manifest["environment"]["commit"] == "abc1234"  # the first run's, kept
     assert len(runs_csv(exp)) == 10
+
+    # common.sh's line with XLA_FLAGS unset is "XLA_FLAGS=": no key either
+    line = 'echo "XLA_FLAGS=${XLA_FLAGS:-}"'
+    assert line in (Path(__file__).resolve().parents[1] / "experiments/gpu/common.sh").read_text()
+    plain = fake_run(tmp_path / "out3", xla_flags="")
+    collect_run(plain, results, "table3-gpu", "deterministic-n1024-plain", 500, cmd,
+                commit="abc1234", log=lambda *_: None)  # fmt: skip
+    runs = json.loads((exp / "manifest.json").read_text())["runs"]
+    assert "xla_flags" not in runs["antmaze-deterministic-n1024-plain-hlps"]
 
 
 def test_the_device_line_names_every_card_once():

@@ -31,6 +31,8 @@ GPU_SCRIPTS=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 trap 'bash "$GPU_SCRIPTS/pack.sh"' EXIT
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c 'import jax; print("jax", jax.__version__, jax.devices())' | tee -a "$OUT/gpu.txt"
-# The caller's XLA_FLAGS (e.g. a cold command's --xla_gpu_enable_triton_gemm=false): collect_gpu
-# records a set one in the run's manifest entry.
+# The caller's XLA_FLAGS as the script starts (e.g. a cold command's
+# --xla_gpu_enable_triton_gemm=false): collect_gpu records a set one in the run's manifest
+# entry. Scripts that set XLA_FLAGS per process later (run_cmdbuf, run_compile) record
+# theirs in their own JSON instead.
 echo "XLA_FLAGS=${XLA_FLAGS:-}" | tee -a "$OUT/gpu.txt"
