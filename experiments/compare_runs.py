@@ -19,7 +19,8 @@ A column is a name with an optional statistic, ``name`` or ``stat:name``:
 
 A run is ``path`` or ``label=path``; the label defaults to the directory's name. A run with
 no row at some env step shows ``–`` there; steps within ``--tolerance`` of each other
-(default 2 %: evaluations at 299 520 and 301 056 env steps) share a row.
+(default 2 %: evaluations at 299 520 and 301 056 env steps) share a row, which shows each
+run's earliest step in it.
 
 Usage::
 
@@ -34,11 +35,12 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from experiments.figures import mean_ci, steps_label, to_float
 
 STATS = ("mean", "mean±se", "median")
 DERIVED = {  # name: (numerator column, Q column)
@@ -66,15 +68,9 @@ def parse_column(text: str) -> tuple[str, str]:
 
 
 def _finite(values) -> np.ndarray:
-    out = []
-    for v in values:
-        try:
-            f = float(v)
-        except (TypeError, ValueError):
-            continue
-        if math.isfinite(f):
-            out.append(f)
-    return np.asarray(out, float)
+    """The entries that are finite numbers (a metrics.csv cell may be empty or ``nan``)."""
+    v = np.array([to_float(x) for x in values], float)
+    return v[np.isfinite(v)]
 
 
 def load_run(path: Path) -> dict[int, dict[str, list]]:
@@ -91,7 +87,7 @@ def load_run(path: Path) -> dict[int, dict[str, list]]:
                 cell = by_step.setdefault(step, {})
                 for key, value in row.items():
                     cell.setdefault(key, []).append(value)
-    except (KeyError, ValueError, TypeError) as err:
+    except (KeyError, ValueError, TypeError, OverflowError, csv.Error) as err:
         raise CompareError(f"{metrics}: not a metrics table with env_steps ({err!r})") from err
     stats_file = path / "latent_stats.json"
     if stats_file.is_file():
@@ -102,7 +98,7 @@ def load_run(path: Path) -> dict[int, dict[str, list]]:
                 for key, value in row.items():
                     if key not in ("env_steps", "seed"):
                         cell.setdefault(key, []).append(value)
-        except (KeyError, ValueError, TypeError) as err:
+        except (KeyError, ValueError, TypeError, OverflowError) as err:
             raise CompareError(f"{stats_file}: not latent_stats rows ({err!r})") from err
     if not by_step:
         raise CompareError(f"{metrics}: no evaluation rows")
@@ -121,10 +117,10 @@ def value(cell: dict[str, list], stat: str, name: str) -> str:
         return "–"
     if stat == "median":
         return _fmt(float(np.median(v)))
-    m = float(v.mean())
+    mean, se, _ = mean_ci(v[:, None])
     if stat == "mean±se" and v.size > 1:
-        return f"{m:.2f} ± {v.std(ddof=1) / math.sqrt(v.size):.2f}"
-    return _fmt(m)
+        return f"{mean[0]:.2f} ± {se[0]:.2f}"
+    return _fmt(float(mean[0]))
 
 
 def _fmt(x: float) -> str:
@@ -149,7 +145,7 @@ def merged_steps(runs: list[dict[int, dict]], tolerance: float) -> list[list[int
 
 
 def table(runs: dict[str, dict[int, dict]], columns: list[str], tolerance: float = 0.02) -> str:
-    """The Markdown table: a row per env step (in thousands, ``k``, from 1 000), a column
+    """The Markdown table: a row per env step (``figures.steps_label``: 301k, 5M), a column
     per entry of ``columns``, each cell the runs' values joined by `` / `` in run order."""
     parsed = [parse_column(c) for c in columns]
     known = {k for run in runs.values() for cell in run.values() for k in cell} | set(DERIVED)
@@ -173,8 +169,7 @@ def table(runs: dict[str, dict[int, dict]], columns: list[str], tolerance: float
                 for s, run in zip(steps, runs.values(), strict=True)
             ]
             cells.append(" / ".join(entries))
-        label = f"{round(first / 1000)} k" if first >= 1000 else str(first)
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append(f"| {steps_label(first)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -158,7 +158,8 @@ def _is_number(x) -> bool:
     return True
 
 
-def _float(x) -> float:
+def to_float(x) -> float:
+    """``float(x)``, or NaN for an empty or non-numeric CSV cell."""
     try:
         return float(x)
     except (TypeError, ValueError):
@@ -171,7 +172,7 @@ def curves_of(rows: list[dict], metric: str = METRIC) -> dict:
     table: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(dict)))
     for r in rows:
         key = (r["task"], r["variant"])
-        table[key][r["method"]][int(float(r["seed"]))][int(float(r["env_steps"]))] = _float(
+        table[key][r["method"]][int(float(r["seed"]))][int(float(r["env_steps"]))] = to_float(
             r[metric]
         )
     out: dict = {}
@@ -207,7 +208,7 @@ def _t975(dof: int) -> float:
         return 1.96
 
 
-def _steps_label(steps) -> str:
+def steps_label(steps) -> str:
     """450048 → ``450k``, 5000000 → ``5M``, 2500000 → ``2.5M``, 800 → ``800``."""
     steps = int(steps)
     if steps >= 1_000_000:
@@ -232,7 +233,7 @@ def final_table(rows: list[dict], experiment: str) -> str:
             steps, values = by_method[m]
             mean, se, _ = mean_ci(values[:, -1:])
             # Methods of a row may end at different steps: each cell names its own.
-            cell = f"{mean[0]:.2f} ± {se[0]:.2f} @ {_steps_label(steps[-1])}"
+            cell = f"{mean[0]:.2f} ± {se[0]:.2f} @ {steps_label(steps[-1])}"
             paper = PAPER.get((paper_experiment(experiment), task, variant.split("-")[0], m))
             if paper:
                 cell += f" ({paper[0]:.2f} ± {paper[1]:.2f})"
@@ -301,9 +302,9 @@ def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
             (r for r in rows if int(float(r["env_steps"])) == stage),
             key=lambda r: int(float(r["t"])),
         )
-        z = np.array([[_float(r["z0"]), _float(r["z1"])] for r in pts])
-        g = np.array([[_float(r["g0"]), _float(r["g1"])] for r in pts])
-        xy = np.array([[_float(r["x"]), _float(r["y"])] for r in pts])
+        z = np.array([[to_float(r["z0"]), to_float(r["z1"])] for r in pts])
+        g = np.array([[to_float(r["g0"]), to_float(r["g1"])] for r in pts])
+        xy = np.array([[to_float(r["x"]), to_float(r["y"])] for r in pts])
         colour = plt.cm.coolwarm_r(np.linspace(0, 1, len(z)))  # red (start) → blue (end)
         ax.scatter(z[:, 0], z[:, 1], c=colour, s=6)
         # above the x–y inset (an inset axes draws at zorder 5), which may cover a corner

@@ -4,7 +4,6 @@ with what is allowed."""
 
 import csv
 import json
-import math
 
 import pytest
 
@@ -55,9 +54,8 @@ def test_cells_are_the_statistics_over_seeds_joined_by_run(runs):
         "| env steps | success_random_goal: a / b | median:walk_fixed: a / b "
         "| high_loss_per_q2: a / b |"
     )
-    se = math.sqrt(0.08) / math.sqrt(2)  # sample std of 0.2, 0.6 over √2
-    assert se == pytest.approx(0.2)
-    # 100: a's mean 0.40 ± 0.20 and b's 0.50 ± 0.00 share the row (101 within 2 %);
+    # 100: a's mean 0.40 ± 0.20 (the sample std of 0.2, 0.6 is √0.08, over √2) and b's
+    # 0.50 ± 0.00 share the row (101 within 2 %);
     # the median of 1, 9, 2 is 2 (the mean would be 4); loss / Q² = 100 / 20² = 0.25
     assert lines[2] == "| 100 | 0.40 ± 0.20 / 0.50 ± 0.00 | 2.00 / – | 0.250 / – |"
     # 200: one seed (no s.e.), the nan loss leaves no ratio, b has no row
@@ -88,6 +86,9 @@ def test_bad_input_is_refused_with_what_is_allowed(runs, tmp_path, capsys):
     assert "--tolerance 1.5 must be in [0, 1)" in capsys.readouterr().err
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "metrics.csv").write_text("seed\n0\n")
+    assert compare_runs.main([str(tmp_path / "broken")]) == 2
+    assert "not a metrics table with env_steps" in capsys.readouterr().err
+    (tmp_path / "broken" / "metrics.csv").write_text("env_steps,seed\ninf,0\n")
     assert compare_runs.main([str(tmp_path / "broken")]) == 2
     assert "not a metrics table with env_steps" in capsys.readouterr().err
     assert compare_runs.main([a, "--cols", "success_random_goal"]) == 0
