@@ -27,6 +27,13 @@ Steps:
    and, unless ``--no-figures``, run :mod:`experiments.figures`.
 
 A run already collected is refused unless ``--replace``.
+
+A run that one command did not finish (``RESUME=1`` on the same warm machine continues the
+earlier command's checkpoint) is collected from its last command's ``$OUT``, which holds the
+whole run's metrics, with each earlier command named by ``--resumed-from WALL COMMAND`` in
+order: the manifest entry's ``wall_s`` is then the total over all commands and its
+``resumed_from`` lists the earlier ones, so that tables and the results README never pass
+it off as a one-command run.
 """
 
 from __future__ import annotations
@@ -151,6 +158,7 @@ def collect_run(
     method: str | None = None,
     commit: str | None = None,
     replace: bool = False,
+    resumed_from: tuple[tuple[float, str], ...] = (),
     log=print,
 ) -> str:
     """Steps 1–5 of the module docstring but the figures; returns the run's key."""
@@ -164,6 +172,12 @@ def collect_run(
         raise CollectError(f"--wall {wall_s}: the command's wall seconds, a finite number > 0")
     if not command.strip():
         raise CollectError("--command is empty: give the exact device command that ran")
+    for wall, earlier in resumed_from:
+        if not (wall > 0 and math.isfinite(wall)) or not earlier.strip():
+            raise CollectError(
+                f"--resumed-from {wall} {earlier!r}: an earlier command's wall seconds (a "
+                "finite number > 0) and its exact text"
+            )
     run = _read_run(source)
     method = method or run["agent"]
     key = run_key(run["task"], variant, method)
@@ -212,8 +226,10 @@ def collect_run(
             "runs": {},
         }
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:00+00:00")
+    total = wall_s + sum(wall for wall, _ in resumed_from)
+    total = round(total, 1)
     manifest.setdefault("runs", {})[key] = {
-        "wall_s": int(wall_s) if float(wall_s).is_integer() else wall_s,
+        "wall_s": int(total) if float(total).is_integer() else total,
         "steps": run["steps"],
         "command": command.strip(),
         "trainer_command": run["trainer_command"],
@@ -221,6 +237,10 @@ def collect_run(
         "timestamp": now,
         "commit": commit,
     }
+    if resumed_from:  # the earlier commands, in order; "command" is the last one
+        manifest["runs"][key]["resumed_from"] = [
+            {"wall_s": wall, "command": earlier.strip()} for wall, earlier in resumed_from
+        ]
     if run["xla_flags"]:  # the caller's, when set (XLA's defaults otherwise)
         manifest["runs"][key]["xla_flags"] = run["xla_flags"]
     environment = manifest.setdefault("environment", {})
@@ -261,12 +281,29 @@ def main(argv=None) -> int:
     parser.add_argument("--method", default=None, help="default: the run's agent")
     parser.add_argument("--wall", type=float, required=True, help="the command's wall seconds")
     parser.add_argument("--command", required=True, help="the exact device command")
+    parser.add_argument(
+        "--resumed-from",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("WALL", "COMMAND"),
+        help="an earlier command that this run resumed (repeat, in order)",
+    )
     parser.add_argument("--commit", default=None, help="the commit it ran at (default: HEAD)")
     parser.add_argument("--results", type=Path, default=Path("results"))
     parser.add_argument("--replace", action="store_true", help="redo a run already collected")
     parser.add_argument("--no-figures", action="store_true", help="skip experiments.figures")
     args = parser.parse_args(argv)
     try:
+        resumed = []
+        for wall, earlier in args.resumed_from:
+            try:
+                resumed.append((float(wall), earlier))
+            except ValueError:
+                raise CollectError(
+                    f"--resumed-from {wall!r}: the first value is the earlier command's wall "
+                    "seconds, a number"
+                ) from None
         collect_run(
             args.source,
             args.results,
@@ -277,6 +314,7 @@ def main(argv=None) -> int:
             method=args.method,
             commit=args.commit,
             replace=args.replace,
+            resumed_from=tuple(resumed),
         )
     except CollectError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -216,10 +216,13 @@ def steps_label(steps) -> str:
     return f"{steps / 1e3:.0f}k" if steps >= 1000 else str(steps)
 
 
-def final_table(rows: list[dict], experiment: str) -> str:
+def final_table(rows: list[dict], experiment: str, commands: dict | None = None) -> str:
     """Markdown: rows (task, variant), columns methods, cells ``ours @ env steps (paper)``:
     the mean ± s.e. over seeds at the last env step all of a method's seeds reached (the
-    paper's figure is at the end of its own, longer, runs)."""
+    paper's figure is at the end of its own, longer, runs). ``commands`` maps a run's
+    ``(task, variant, method)`` to the number of device commands it took when more than
+    one (a resumed run); its cell says so."""
+    commands = commands or {}
     curves = curves_of(rows)
     methods = list(dict.fromkeys(r["method"] for r in rows))
     head = "| task | variant | " + " | ".join(LABELS.get(m, m) for m in methods) + " |"
@@ -234,6 +237,8 @@ def final_table(rows: list[dict], experiment: str) -> str:
             mean, se, _ = mean_ci(values[:, -1:])
             # Methods of a row may end at different steps: each cell names its own.
             cell = f"{mean[0]:.2f} ± {se[0]:.2f} @ {steps_label(steps[-1])}"
+            if commands.get((task, variant, m), 1) > 1:
+                cell += f" [{commands[(task, variant, m)]} commands]"
             paper = PAPER.get((paper_experiment(experiment), task, variant.split("-")[0], m))
             if paper:
                 cell += f" ({paper[0]:.2f} ± {paper[1]:.2f})"
@@ -329,22 +334,29 @@ def plot_latents(rows: list[dict], path: Path, max_stages: int = 4):
 def build(results: Path) -> list[Path]:
     """Rebuild every figure and table under ``results``; returns the files written."""
     written = []
-    summary, commands = [], []
+    from experiments.collect_gpu import parse_key
+
+    summary, commands, resumed = [], [], []
     for exp_dir in sorted(p for p in results.iterdir() if (p / "runs.csv").exists()):
         rows = read_csv(exp_dir / "runs.csv", RUN_COLUMNS)
         if not rows:
             continue
         experiment = exp_dir.name
+        manifest = {}
+        if (exp_dir / "manifest.json").exists():
+            manifest = json.loads((exp_dir / "manifest.json").read_text())
+        counts = {
+            parse_key(name): 1 + len(run["resumed_from"])
+            for name, run in manifest.get("runs", {}).items()
+            if isinstance(run, dict) and run.get("resumed_from")
+        }
         plot_curves(rows, experiment, exp_dir / "curves.png")
-        (exp_dir / "table.md").write_text(final_table(rows, experiment))
+        (exp_dir / "table.md").write_text(final_table(rows, experiment, counts))
         written += [exp_dir / "curves.png", exp_dir / "table.md"]
         if (exp_dir / "latents.csv").exists():
             latents = read_csv(exp_dir / "latents.csv", LATENT_COLUMNS)
             plot_latents(latents, exp_dir / "latents.png")
             written.append(exp_dir / "latents.png")
-        manifest = {}
-        if (exp_dir / "manifest.json").exists():
-            manifest = json.loads((exp_dir / "manifest.json").read_text())
         steps = max(int(float(r["env_steps"])) for r in rows)
         seeds = len({r["seed"] for r in rows})
         runs = len({(r["task"], r["variant"], r["method"]) for r in rows})
@@ -360,13 +372,28 @@ def build(results: Path) -> list[Path]:
         if manifest.get("command"):
             commands.append(f"- `{experiment}`: `{manifest['command']}`")
         for name, run in sorted(manifest.get("runs", {}).items()):
-            if isinstance(run, dict) and run.get("command"):
+            if not (isinstance(run, dict) and run.get("command")):
+                continue
+            if run.get("resumed_from"):  # several commands: each, in order
+                steps_of = [f"`{e['command']}` ({e['wall_s']} s)" for e in run["resumed_from"]]
+                steps_of.append(f"`{run['command']}`")
+                resumed.append(
+                    f"- `{experiment}/{name}` ({run['wall_s']} s in all): "
+                    + ", then ".join(steps_of)
+                )
+            else:
                 commands.append(f"- `{experiment}/{name}`: `{run['command']}`")
     readme = results / "README.md"
     tail = README_TAIL
     if commands:
         tail += "\nRuns made by one command each (the exact command):\n\n" + "\n".join(commands)
         tail += "\n"
+    if resumed:
+        tail += (
+            "\nRuns resumed across commands on one warm machine (`RESUME=1` continues the "
+            "earlier command's checkpoint; marked `[K commands]` in the tables; not "
+            "one-command results):\n\n" + "\n".join(resumed) + "\n"
+        )
     readme.write_text(README_HEAD + "\n".join(summary) + "\n" + tail)
     written.append(readme)
     return written

@@ -126,6 +126,36 @@ def test_a_run_is_copied_summarised_and_added_to_the_manifest(tmp_path):
     assert "xla_flags" not in runs["antmaze-deterministic-n1024-plain-hlps"]
 
 
+def test_a_resumed_run_names_every_command_and_is_never_a_one_command_result(tmp_path):
+    from experiments import figures
+
+    results = tmp_path / "results"
+    first = "N=1024 bash experiments/gpu/run_learning.sh"
+    one = fake_run(tmp_path / "one")
+    collect_run(one, results, "table3-gpu", "single", 500, first, commit="abc1234",
+                log=lambda *_: None)  # fmt: skip
+    two = fake_run(tmp_path / "two", steps=(100, 200, 300))
+    key = collect_run(two, results, "table3-gpu", "resumed", 520.5, f"RESUME=1 {first}",
+                      commit="abc1234", resumed_from=((503.8, first),),
+                      log=lambda *_: None)  # fmt: skip
+    entry = json.loads((results / "table3-gpu" / "manifest.json").read_text())["runs"][key]
+    assert entry["wall_s"] == pytest.approx(1024.3)  # both commands
+    assert entry["command"] == f"RESUME=1 {first}"
+    assert entry["resumed_from"] == [{"wall_s": 503.8, "command": first}]
+    assert entry["steps"] == 300
+
+    figures.build(results)
+    table = (results / "table3-gpu" / "table.md").read_text()
+    (resumed_row,) = [line for line in table.splitlines() if "| resumed |" in line]
+    (single_row,) = [line for line in table.splitlines() if "| single |" in line]
+    assert "@ 300 [2 commands]" in resumed_row and "commands" not in single_row
+    readme = (results / "README.md").read_text()
+    one_command, resumed = readme.split("Runs resumed across commands")
+    assert "table3-gpu/antmaze-single-hlps" in one_command
+    assert "antmaze-resumed-hlps" not in one_command
+    assert f"(1024.3 s in all): `{first}` (503.8 s), then `RESUME=1 {first}`" in resumed
+
+
 def test_the_device_line_names_every_card_once():
     h200, h100 = {"device_kind": "NVIDIA H200"}, {"device_kind": "NVIDIA H100 80GB HBM3"}
     assert collect_gpu.cards_of({"a": h200, "b": h200}) == "NVIDIA H200"
@@ -151,6 +181,10 @@ def test_bad_input_is_refused_with_what_is_allowed(tmp_path, capsys):
     refused([str(source), "--variant", "Dense_cap", *base], "allowed are lower-case words")
     refused([str(source), "--variant", "dense--cap", *base], "joined by single '-'")
     refused([str(source), "--variant", "dense", "--method", "a-b", *base], "method 'a-b'")
+    resumed = ["--variant", "dense", "--resumed-from"]
+    refused([str(source), *resumed, "abc", "bash x.sh", *base], "the first value is")
+    refused([str(source), *resumed, "-5", "bash x.sh", *base], "a finite number > 0")
+    refused([str(source), *resumed, "500", " ", *base], "and its exact text")
     refused([str(tmp_path / "nowhere"), "--variant", "dense", *base], "not a directory")
     assert not (tmp_path / "results").exists()  # nothing written on refusal
     wall0 = [*base]
