@@ -60,8 +60,15 @@ class Checkpointer:
         """``create=False`` for a reader (evaluation, ``--init-from``): no empty folder is
         made in a run that has none."""
         self.directory = os.path.abspath(os.fspath(directory))
+        # The items' handlers named up front: a manager that has not saved in this process
+        # (a resume, an evaluation) can then read a step's metadata (:meth:`_mismatch`);
+        # without them orbax warns that it cannot and the layout check is skipped.
         self.manager = ocp.CheckpointManager(
             self.directory,
+            item_handlers={
+                "state": ocp.StandardCheckpointHandler(),
+                "meta": ocp.JsonCheckpointHandler(),
+            },
             options=ocp.CheckpointManagerOptions(
                 max_to_keep=max_to_keep, enable_async_checkpointing=False, create=create
             ),

@@ -4,6 +4,7 @@ seeds, bit-identical resume, atomic checkpoints, NaN stop, the command line, and
 
 import csv
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -229,7 +230,7 @@ def test_stop_when_ends_the_run_after_the_interval_it_accepts_and_resumes(point_
 # (seen at 53a4bda too, before readers were closed; a script with the same steps shows none).
 # Only that warning is ignored, in this one test.
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path):
+def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path, caplog):
     state = point_run["state"]
     ckpt = checkpoint.Checkpointer(tmp_path / "ckpt")
     ckpt.save(5, state, {"env_steps": 20})
@@ -240,12 +241,16 @@ def test_a_save_that_fails_midway_keeps_the_last_checkpoint(point_run, tmp_path)
     ckpt.close()
     fresh = checkpoint.Checkpointer(tmp_path / "ckpt")
     assert fresh.latest_step() == 5
+    # A state with one more array (another configuration or version): one clear error, also
+    # from a checkpointer that has neither saved nor restored (a resume in a new process:
+    # its layout check once read no metadata there, with orbax's "could not be restored").
+    grown = (state, jnp.zeros(3))
+    with caplog.at_level(logging.WARNING):
+        with pytest.raises(ValueError, match="does not fit this run's state: it holds .* arrays"):
+            fresh.restore(jax.eval_shape(lambda: grown))
+    assert "could not be restored" not in caplog.text
     restored, meta = fresh.restore(jax.eval_shape(lambda: state))
     assert meta == {"env_steps": 20} and leaves_equal(restored, state)
-    # A state with one more array (another configuration or version): one clear error.
-    grown = (state, jnp.zeros(3))
-    with pytest.raises(ValueError, match="does not fit this run's state: it holds .* arrays"):
-        fresh.restore(jax.eval_shape(lambda: grown))
     # Same arrays, one of another shape: the error names the array and both shapes.
     first, *rest = jax.tree.leaves(state)
     reshaped = [jnp.zeros((first.size + 1,), first.dtype), *rest]
