@@ -13,8 +13,9 @@ Steps:
    command), ``gpu.txt`` (``nvidia-smi``'s card line, then jax's devices, then
    ``XLA_FLAGS=<the caller's>``; runs before that line existed have two lines) and
    ``train.log``;
-   ``latents.tgz`` is optional;
-2. copy them (not the latents or the compilation cache) to
+   ``latents.tgz`` and ``cache_keys.jsonl`` (each program's compilation-cache key, part by
+   part: :mod:`experiments.cache_keys`) are optional;
+2. copy them and the cache keys (not the latents or the compilation cache) to
    ``raw/<task>-<variant>-<method>/`` (task and method from ``config.json``);
 3. with ``latents.tgz``: :mod:`experiments.latent_stats` writes ``latent_stats.json`` and
    ``latents.png`` there, with the task's fixed eval goal and the run's k;
@@ -50,6 +51,7 @@ import sys
 from pathlib import Path
 
 REQUIRED = ("metrics.csv", "config.json", "command.txt", "gpu.txt", "train.log")
+OPTIONAL = ("cache_keys.jsonl",)  # copied when the command brought it back
 VARIANT = re.compile(r"^[a-z0-9][a-z0-9.]*(-[a-z0-9.]+)*$")
 METHOD = re.compile(r"^[a-z0-9_]+$")
 
@@ -134,6 +136,9 @@ def _copy_and_summarise(source: Path, raw: Path, run: dict, variant: str, log) -
 
     for name in REQUIRED:
         shutil.copy2(source / name, raw / name)
+    for name in OPTIONAL:
+        if (source / name).is_file():
+            shutil.copy2(source / name, raw / name)
     latents = source / "latents.tgz"
     if latents.is_file():
         spec = TASKS.get(run["task"])

@@ -37,6 +37,7 @@ def fake_run(
         gpu += f"XLA_FLAGS={xla_flags}\n"
     (root / "gpu.txt").write_text(gpu)
     (root / "train.log").write_text("compiled in 1 s\n")
+    (root / "cache_keys.jsonl").write_text('{"key": "jit__init-ab", "parts": {}}\n')
     xy = np.zeros((T, 4, 2))
     xy[:, 2, 1] = 2.0 * np.arange(T)  # a random-goal episode walks 10 along y
     xy[:, 0, 1] = 1.6 * np.arange(T)  # the fixed-goal episode ends at (0, 8)
@@ -65,6 +66,7 @@ def test_a_run_is_copied_summarised_and_added_to_the_manifest(tmp_path):
     raw = exp / "raw" / key
     for name in collect_gpu.REQUIRED:
         assert (raw / name).read_bytes() == (source / name).read_bytes()
+    assert (raw / "cache_keys.jsonl").read_bytes() == (source / "cache_keys.jsonl").read_bytes()
     assert not (raw / "latents.tgz").exists()
     stats = json.loads((raw / "latent_stats.json").read_text())
     assert stats["goal"] == "0.0,8.0"  # antmaze's fixed eval goal

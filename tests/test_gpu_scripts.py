@@ -27,6 +27,10 @@ GPU = Path(__file__).resolve().parents[1] / "experiments" / "gpu"
 FAKE_PYTHON = f"""#!/usr/bin/env bash
 # python3 stand-in: arithmetic runs, the trainer records its arguments and writes metrics.
 if [ "$1" = -c ] && [[ "$2" == print* ]]; then exec {sys.executable} "$@"; fi
+# the trainer under experiments.cache_keys's recorder: note the log, then the trainer itself
+if [ "$1" = -m ] && [ "$2" = experiments.cache_keys ] && [ "$3" = run ] && [ "$6" = -- ]; then
+  echo "$5" > "$FAKE_TRAIN_ARGS.keylog"; set -- -m "$7" "${{@:8}}"
+fi
 if [ "$1" = -m ] && [ "$2" = hlps_jax.train ]; then
   shift 2; printf '%s\\n' "$@" > "$FAKE_TRAIN_ARGS"
   while [ $# -gt 0 ]; do
@@ -132,6 +136,9 @@ def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
     assert flags["--hlps.far-cap"] == "2"
     assert flags["--agent"] == "oracle" and flags["--run"] == "antpush_oracle_gpu"
     assert (out / "command.txt").read_text().startswith("python3 -m hlps_jax.train")
+    # the trainer ran under the cache-key recorder, its log under $OUT
+    keylog = (fake_device[2] / "train_args.txt.keylog").read_text().strip()
+    assert keylog == str(out / "cache_keys.jsonl")
 
 
 def test_run_learning_caps_the_trainer_limit_at_540_s(fake_device):

@@ -82,10 +82,15 @@ carried=$(mktemp)  # the cache's files as carried in: only the ones the trainer 
     cp -f "$runs/$run/metrics.csv" "$OUT/.metrics.tmp" && mv -f "$OUT/.metrics.tmp" "$OUT/metrics.csv"
   done ) > /dev/null 2>&1 &
 copier=$!
-timeout "${TRAIN_TIMEOUT:-$(left 565)}" python3 -m hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
+# experiments.cache_keys runs the trainer with each program's compilation-cache key, part by
+# part, in $OUT/cache_keys.jsonl: `python -m experiments.cache_keys compare A B` says which
+# part of a key changed when a carried .jaxcache missed (0s', thirty-second session).
+timeout "${TRAIN_TIMEOUT:-$(left 565)}" python3 -m experiments.cache_keys run \
+  --log "$OUT/cache_keys.jsonl" -- hlps_jax.train "${args[@]}" > "$OUT/train.log" 2>&1
 echo "train rc=$?"; kill "$copier" 2>/dev/null; wait "$copier" 2>/dev/null
 rm -f "$OUT/.metrics.tmp"; grep -v -i warp "$OUT/train.log" | tail -15
-# At most 8 files come back: the metrics, config and log as they are, the latents as one tar.
+# At most 8 files come back: the metrics, config, log and cache keys as they are, the latents
+# as one tar (with command.txt, gpu.txt and jaxcache.tgz: 8).
 cp "$runs/$run/metrics.csv" "$OUT/metrics.csv" 2>/dev/null
 cp "$runs/$run/config.json" "$OUT/config.json" 2>/dev/null
 tar -C "$runs/$run" -czf "$OUT/latents.tgz" latents 2>/dev/null

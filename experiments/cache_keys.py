@@ -1,0 +1,183 @@
+"""What XLA's persistent compilation cache keyed each program on, and which part of the key
+differs between two commands: the tool for "the carried ``.jaxcache`` missed" (0s′, the
+thirty-second session: all three programs compiled again on another H100 host).
+
+    python -m experiments.cache_keys run --log keys.jsonl -- hlps_jax.train --task antmaze ...
+    python -m experiments.cache_keys compare A/cache_keys.jsonl B/cache_keys.jsonl
+
+``run`` runs a module (``python -m MODULE ARGS``) with every cache key jax computes written to
+``--log``, one JSON line per program: ``{"key": "jit__interval_full-<hash>", "parts":
+{"computation": <hash>, "jax_lib version": …, "backend version": …, "XLA flags": …,
+"compile_options": …, "accelerator_config": …, …}}``, each part's own SHA-256 as jax's
+``cache_key`` module logs it at DEBUG. ``compare`` matches the programs of two logs by name
+(in order, for a name compiled more than once) and prints, per program, the key's parts that
+differ (a Markdown table); programs only one log has are named.
+
+It reads jax's private ``jax._src.cache_key`` (its ``get`` and its debug lines). Where a jax
+version lacks them, ``run`` says so on stderr and runs the module unrecorded: a diagnostic
+never costs a learning run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import runpy
+import sys
+from pathlib import Path
+
+PREFIX = "get_cache_key hash of serialized "
+
+
+class CacheKeyError(ValueError):
+    """Bad input: the message says what was wrong and what is allowed."""
+
+
+class _Parts(logging.Handler):
+    """Collects one key's part hashes from jax's debug lines."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.parts: dict[str, str] = {}
+
+    def emit(self, record):
+        message = record.getMessage()
+        if message.startswith(PREFIX):
+            name, _, digest = message.removeprefix(PREFIX).rpartition(": ")
+            self.parts[name] = digest
+
+
+def record(path: str | Path) -> bool:
+    """From now on, append every cache key jax computes in this process to ``path`` (JSON
+    lines); ``False`` (and a note on stderr) where this jax has no ``cache_key.get``."""
+    try:
+        from jax._src import cache_key
+    except ImportError as err:
+        print(
+            f"cache_keys: not recorded, this jax has no cache_key module ({err})", file=sys.stderr
+        )
+        return False
+    original = getattr(cache_key, "get", None)
+    if original is None or not hasattr(cache_key, "logger"):
+        print("cache_keys: not recorded, this jax's cache_key has no get/logger", file=sys.stderr)
+        return False
+    handler = _Parts()
+    cache_key.logger.addHandler(handler)
+    cache_key.logger.setLevel(logging.DEBUG)
+    cache_key.logger.propagate = False  # the parts go to the file, not to the run's log
+    out = Path(path)
+
+    def get(*args, **kwargs):
+        handler.parts = {}
+        key = original(*args, **kwargs)
+        with open(out, "a") as f:
+            f.write(json.dumps({"key": key, "parts": handler.parts}) + "\n")
+        return key
+
+    cache_key.get = get
+    return True
+
+
+def read(path: str | Path) -> list[dict]:
+    """The programs of a ``run`` log, in compile order."""
+    path = Path(path)
+    if not path.is_file():
+        raise CacheKeyError(f"{path}: no such file (a cache_keys.jsonl written by `run`)")
+    programs = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            entry = json.loads(line)
+            if not (isinstance(entry["key"], str) and isinstance(entry["parts"], dict)):
+                raise TypeError("key must be a string and parts an object")
+        except (json.JSONDecodeError, KeyError, TypeError) as err:
+            raise CacheKeyError(
+                f"{path}:{i}: not a cache-key line ({err}); each line is "
+                '{"key": "<program>-<hash>", "parts": {<part>: <hash>}}'
+            ) from err
+        programs.append(entry)
+    return programs
+
+
+def program_name(key: str) -> str:
+    """``jit__interval_full`` of ``jit__interval_full-<hash>``."""
+    return key.rpartition("-")[0] or key
+
+
+def compare(a: list[dict], b: list[dict]) -> list[dict]:
+    """Per program (matched by name, in order): ``{"program", "same", "differs"}`` with the
+    parts that differ (``differs`` empty: the same key) or ``{"program", "only": "A"|"B"}``."""
+
+    def by_name(programs):
+        out: dict[str, list[dict]] = {}
+        for p in programs:
+            out.setdefault(program_name(p["key"]), []).append(p)
+        return out
+
+    left, right = by_name(a), by_name(b)
+    rows = []
+    for name in dict.fromkeys([*left, *right]):
+        xs, ys = left.get(name, []), right.get(name, [])
+        for i in range(max(len(xs), len(ys))):
+            label = name if max(len(xs), len(ys)) == 1 else f"{name} #{i + 1}"
+            if i >= len(xs) or i >= len(ys):
+                rows.append({"program": label, "only": "A" if i < len(xs) else "B"})
+                continue
+            pa, pb = xs[i]["parts"], ys[i]["parts"]
+            parts = list(dict.fromkeys([*pa, *pb]))
+            rows.append(
+                {
+                    "program": label,
+                    "same": xs[i]["key"] == ys[i]["key"],
+                    "differs": [p for p in parts if pa.get(p) != pb.get(p)],
+                }
+            )
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| program | key | parts that differ |", "| --- | --- | --- |"]
+    for r in rows:
+        if "only" in r:
+            lines.append(f"| {r['program']} | only in {r['only']} | – |")
+        else:
+            same = "same" if r["same"] else "differs"
+            lines.append(f"| {r['program']} | {same} | {', '.join(r['differs']) or '–'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run `python -m MODULE ARGS` recording its cache keys")
+    run.add_argument("--log", required=True, type=Path, help="the JSON-lines file to append to")
+    run.add_argument("module", help="the module to run, e.g. hlps_jax.train")
+    run.add_argument("args", nargs=argparse.REMAINDER, help="its arguments (after --)")
+    cmp = sub.add_parser("compare", help="which parts of two logs' keys differ")
+    cmp.add_argument("a", type=Path)
+    cmp.add_argument("b", type=Path)
+    args = parser.parse_args(argv)
+    if args.command == "run":
+        module_args = args.args[1:] if args.args[:1] == ["--"] else args.args
+        record(args.log)
+        sys.argv = [args.module, *module_args]
+        try:
+            runpy.run_module(args.module, run_name="__main__", alter_sys=True)
+        except SystemExit as exit_:  # the module's own exit status is the command's
+            code = exit_.code
+            return code if isinstance(code, int) else (0 if code is None else 1)
+        return 0
+    try:
+        rows = compare(read(args.a), read(args.b))
+    except CacheKeyError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(table(rows), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

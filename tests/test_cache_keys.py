@@ -1,0 +1,111 @@
+"""experiments.cache_keys: a module run under ``run`` logs every program's cache-key parts,
+``compare`` names the part that differs (XLA flags, the computation), exit codes pass
+through, and bad logs are refused with what is allowed."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from experiments import cache_keys
+
+ROOT = Path(__file__).resolve().parents[1]
+PROGRAM = """
+import sys
+import jax
+import jax.numpy as jnp
+n = int(sys.argv[1])
+def f(x):
+    return jnp.sin(x) @ x
+print(float(jax.jit(f)(jnp.ones((n, n))).sum()))
+sys.exit(int(sys.argv[2]))
+"""
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    """Five runs of one tiny program: the baseline, another XLA flag (and exit status 3),
+    another shape, the baseline again; each with a fresh compilation cache at one path
+    (moved to ``cc-<name>`` afterwards), and the baseline with its cache at another path."""
+    tmp = tmp_path_factory.mktemp("keys")
+    (tmp / "tiny_prog.py").write_text(PROGRAM)
+    out = {}
+    runs = [("base", 4, 0, ""), ("flag", 4, 3, "--xla_cpu_enable_fast_math=false"),
+            ("shape", 5, 0, ""), ("again", 4, 0, ""), ("moved", 4, 0, "")]  # fmt: skip
+    for name, n, code, flags in runs:
+        env = {
+            **os.environ,
+            "PYTHONPATH": f"{tmp}{os.pathsep}{ROOT}",
+            "JAX_PLATFORMS": "cpu",
+            "JAX_COMPILATION_CACHE_DIR": str(tmp / ("elsewhere" if name == "moved" else "cc")),
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+            "XLA_FLAGS": flags,
+        }
+        log = tmp / f"{name}.jsonl"
+        proc = subprocess.run(
+            [sys.executable, "-m", "experiments.cache_keys", "run", "--log", str(log),
+             "--", "tiny_prog", str(n), str(code)],
+            env=env, capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        (tmp / ("elsewhere" if name == "moved" else "cc")).rename(tmp / f"cc-{name}")
+        out[name] = (log, proc)
+    return out
+
+
+def test_every_program_is_logged_with_its_parts_and_the_exit_status_passes(logs):
+    log, proc = logs["base"]
+    assert proc.returncode == 0 and proc.stdout.split()[-1] == "53.85414123535156"
+    assert "get_cache_key" not in proc.stderr  # the parts go to the log, not the output
+    programs = cache_keys.read(log)
+    f = [p for p in programs if cache_keys.program_name(p["key"]) == "jit_f"]
+    assert len(f) == 1
+    parts = f[0]["parts"]
+    for part in ("computation", "XLA flags", "compile_options", "accelerator_config"):
+        assert len(parts[part]) == 64  # a SHA-256 in hex
+    # the key is the program's cache file name (jit_f-<hash>-cache)
+    (cached,) = [p.name for p in (log.parent / "cc-base").iterdir() if p.name.startswith("jit_f-")]
+    assert cached == f[0]["key"] + "-cache"
+    assert logs["flag"][1].returncode == 3
+
+
+def test_compare_names_the_part_that_differs(logs, capsys):
+    base, flag, shape = (cache_keys.read(logs[k][0]) for k in ("base", "flag", "shape"))
+    rows = {r["program"]: r for r in cache_keys.compare(base, flag)}
+    # the flag is in the key twice: as a flag, and in the compile options' debug options
+    # when it changes one from its default
+    differs = rows["jit_f"]["differs"]
+    assert "XLA flags" in differs and "computation" not in differs and not rows["jit_f"]["same"]
+    rows = {r["program"]: r for r in cache_keys.compare(base, shape)}
+    differs = rows["jit_f"]["differs"]  # the shapes are in the options' layouts too
+    assert "computation" in differs and "XLA flags" not in differs
+    # the same program in another process: every key the same (what a cache hit needs)
+    again = cache_keys.compare(base, cache_keys.read(logs["again"][0]))
+    assert again and all(r["same"] and not r["differs"] for r in again)
+    # ... but not with the cache at another path: jax's key holds the cache's directory in
+    # its compile options (the thirty-second session found this; the GPU scripts keep the
+    # cache at one path, $PWD/.jaxcache)
+    moved = cache_keys.compare(base, cache_keys.read(logs["moved"][0]))
+    assert all(r["differs"] == ["compile_options"] for r in moved)
+    assert cache_keys.compare(base, base)[0] == {
+        "program": cache_keys.program_name(base[0]["key"]), "same": True, "differs": []
+    }  # fmt: skip
+    # a program compiled twice in one log and once in the other
+    twice = cache_keys.compare(base + base[-1:], base)
+    assert twice[-1] == {"program": f"{twice[-2]['program'].split(' #')[0]} #2", "only": "A"}
+    assert cache_keys.main(["compare", str(logs["base"][0]), str(logs["flag"][0])]) == 0
+    out = capsys.readouterr().out
+    assert "| jit_f | differs | XLA flags" in out
+
+
+def test_bad_logs_are_refused_with_what_is_allowed(tmp_path, capsys):
+    good = tmp_path / "good.jsonl"
+    good.write_text(json.dumps({"key": "jit_f-abc", "parts": {}}) + "\n")
+    assert cache_keys.main(["compare", str(good), str(tmp_path / "none.jsonl")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"key": "jit_f-abc", "parts": {}}\n{"key": 3}\n')
+    assert cache_keys.main(["compare", str(good), str(bad)]) == 2
+    assert "bad.jsonl:2: not a cache-key line" in capsys.readouterr().err
