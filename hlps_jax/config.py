@@ -125,6 +125,18 @@ class TrainConfig:
     the first episode of each env is shorter, and those shortened episodes count in
     ``train_return``/``train_success`` (and HESS's success rate). Off by default, as in the
     runs so far. Part of a run's identity.
+    ``eval_group``: evaluate this many intervals' policies in one batched evaluation program
+    (default 1: each interval's right after it). An evaluation's 2 × ``eval_episodes``
+    episodes per seed step one env step at a time, so on a GPU it is latency-bound (≈ 22 s of
+    an 87 s interval at 10 × 1 024 on an H100) and G snapshots cost about what one does.
+    With G > 1 each interval ends with a copy of the agents; the copies are evaluated
+    together after every G-th interval (the first interval's alone, which measures the
+    cost for ``time_limit``'s forecast), and before every checkpoint, a ``time_limit`` stop
+    and the run's end, so checkpoints and ``metrics.csv`` are those of G = 1 (each row's
+    evaluation uses its interval's agents and key; ``wall_s`` is then the interval's end,
+    not its evaluation's). The rows of a group are written when it is evaluated, and
+    ``stop_when`` sees them then. Not part of a run's identity. Tested on one device; on a
+    mesh the copies keep the agents' shardings (not yet run there).
     ``distributed``: start JAX's distributed runtime first (``jax.distributed.initialize``;
     coordinator ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID``, or a
     cluster JAX detects, e.g. SLURM), so that ``devices="all"`` spans every host; process 0
@@ -144,6 +156,7 @@ class TrainConfig:
     eval_every: int = 25_000
     eval_episodes: int = 10
     checkpoint_every: int = 1
+    eval_group: int = 1
     run: str = ""
     runs_dir: str = "runs"
     init_from: str = ""
@@ -204,6 +217,10 @@ class TrainConfig:
             raise ValueError(f"time_limit must be >= 0 seconds (0: none), got {self.time_limit}")
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        if self.eval_group < 1:
+            raise ValueError(
+                f"eval_group must be >= 1 (intervals evaluated together), got {self.eval_group}"
+            )
         if self.learning_starts < 0:
             raise ValueError(f"learning_starts must be >= 0, got {self.learning_starts}")
         if not self.utd > 0:

@@ -184,7 +184,12 @@ class Programs:
             self._interval_full, donate_argnums=0, compiler_options=opts, **full_kw
         )
         self.evaluate = jax.jit(self._evaluate, compiler_options=opts)
+        # eval_group > 1: a copy of the agents at an interval's end (the state is donated to
+        # the next interval), and G copies evaluated in one program.
+        self.snapshot = jax.jit(lambda agents: jax.tree.map(jnp.copy, agents))
+        self.evaluate_group = jax.jit(self._evaluate_group, compiler_options=opts)
         self._full = self._partial = self._evaluate_compiled = None
+        self._group_compiled = {}  # eval_group G → its compiled evaluation
 
     # --- devices ------------------------------------------------------------------------
     def _mesh(self) -> Mesh | None:
@@ -278,7 +283,12 @@ class Programs:
         )
 
     def compiled(
-        self, state: TrainState, partial: bool = False, evaluation: bool = True, full: bool = True
+        self,
+        state: TrainState,
+        partial: bool = False,
+        evaluation: bool = True,
+        full: bool = True,
+        group: int = 1,
     ):
         """Ahead-of-time compiled ``(run_interval, evaluate)`` for states like ``state``,
         compiled once per :class:`Programs` and reused by every later call.
@@ -291,15 +301,22 @@ class Programs:
         changes the result. ``evaluation=False`` skips the evaluation program (benchmarks;
         the second element is then ``None`` until a later call compiles it); ``full=False``
         defers the full-interval program to its first use (a run shorter than one interval
-        never needs it). The programs are lowered one after the other and compiled in
+        never needs it). ``group`` > 1 (``eval_group``): the evaluation is
+        :meth:`_evaluate_group` for that many snapshots, called as ``evaluate(snapshots,
+        keys [G, 2])``. The programs are lowered one after the other and compiled in
         parallel threads, meant for the GPU host's spare cores (compile dominates a short
         GPU run's wall time; whether the threads shorten it there is not yet measured).
         """
         todo = {}
         if full and self._full is None:
             todo["_full"] = self.interval_full.lower(state)
-        if evaluation and self._evaluate_compiled is None:
+        if evaluation and group == 1 and self._evaluate_compiled is None:
             todo["_evaluate_compiled"] = self.evaluate.lower(state.seeds.agent, self.eval_key(0))
+        if evaluation and group > 1 and group not in self._group_compiled:
+            key = self.eval_key(0)
+            keys = jax.ShapeDtypeStruct((group, *key.shape), key.dtype)
+            snapshots = (state.seeds.agent,) * group  # their shapes and shardings
+            todo[("group", group)] = self.evaluate_group.lower(snapshots, keys)
         if partial and self._partial is None:
             todo["_partial"] = self.interval.lower(state, jnp.int32(1))
         if len(todo) > 1:
@@ -310,7 +327,10 @@ class Programs:
         else:
             done = {name: low.compile() for name, low in todo.items()}
         for name, program in done.items():
-            setattr(self, name, program)
+            if isinstance(name, tuple):
+                self._group_compiled[name[1]] = program
+            else:
+                setattr(self, name, program)
 
         def run_interval(state, n: int):
             if n == self.config.interval_steps:
@@ -321,6 +341,8 @@ class Programs:
                 self._partial = self.interval.lower(state, jnp.int32(1)).compile()
             return self._partial(state, jnp.int32(n))
 
+        if group > 1:
+            return run_interval, self._group_compiled.get(group)
         return run_interval, self._evaluate_compiled
 
     # --- init ---------------------------------------------------------------------------
@@ -530,6 +552,13 @@ class Programs:
         keys = jax.random.split(key, jax.tree.leaves(agents)[0].shape[0])
         return jax.vmap(one_seed)(agents, keys)
 
+    def _evaluate_group(self, snapshots: tuple, keys: jax.Array):
+        """:meth:`_evaluate` of G agent snapshots (a tuple of ``[S, ...]`` pytrees) with their
+        own keys ``[G, 2]``, batched: ``(metrics [G, S], traces [G, S, ...])``. Each
+        snapshot's episodes are those :meth:`_evaluate` runs for it alone."""
+        agents = jax.tree.map(lambda *xs: jnp.stack(xs), *snapshots)
+        return jax.vmap(self._evaluate)(agents, keys)
+
     def eval_key(self, env_steps: int) -> jax.Array:
         """Evaluation's own key: independent of the training stream."""
         base = jax.random.fold_in(jax.random.PRNGKey(self.config.seed), EVAL_SALT)
@@ -653,8 +682,13 @@ def make_train(config: TrainConfig, env=None, agent=None):
         steps=None,
         time_limit=None,
         stop_when=None,
+        eval_group=None,
     ):
         cfg = config if steps is None else dataclasses.replace(config, steps=steps)
+        if eval_group is not None:
+            cfg = dataclasses.replace(cfg, eval_group=eval_group)
+            cfg.validate()
+        group = cfg.eval_group
         limit = cfg.time_limit if time_limit is None else time_limit
         lead = jax.process_index() == 0  # the one process that logs and writes files
         if not lead:
@@ -703,7 +737,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
         partial = step % per_interval != 0 or total % per_interval != 0
         # ... and a full one only if some interval of this call runs whole.
         full = -(-step // per_interval) * per_interval + per_interval <= total
-        interval, evaluate = programs.compiled(state, partial=partial, full=full)
+        interval, evaluate = programs.compiled(state, partial=partial, full=full, group=group)
         cache = jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir
         log(
             f"compiled in {time.perf_counter() - t_compile:.1f} s"
@@ -721,9 +755,15 @@ def make_train(config: TrainConfig, env=None, agent=None):
         t_start = time.perf_counter()
         intervals_done = 0
         # --time-limit's forecast of the next interval, from the previous one: its training
-        # seconds per step (the interval may have been short: a resume, an uneven end) and
-        # its fixed part (evaluation, logs, checkpoint). None before the first interval.
-        step_s = overhead_s = None
+        # seconds per step (the interval may have been short: a resume, an uneven end), its
+        # fixed part (logs, checkpoint) and the last evaluation's seconds (reserved for the
+        # evaluation that follows the next interval, with eval_group > 1 that of the
+        # intervals still waiting). None before the first interval.
+        step_s = overhead_s = eval_s = None
+        # eval_group > 1: (env steps, agents' copy, sums, env steps/s, wall s) of the
+        # intervals whose evaluation waits for their group.
+        pending = []
+        stop_requested = False
 
         def save_unless_saved(state, step, last_ckpt):
             """An early stop's checkpoint (none if this step has one); the new latest step."""
@@ -732,12 +772,53 @@ def make_train(config: TrainConfig, env=None, agent=None):
             checkpointer.save(step, state, {"env_steps": step * n_envs, "step": step})
             return step
 
+        def evaluate_pending():
+            """Evaluate the waiting intervals (one program call), then write their rows in
+            order; returns the seconds it took. Sets ``stop_requested`` when ``stop_when``
+            accepts a row group."""
+            nonlocal stop_requested
+            t_eval = time.perf_counter()
+            keys = [np.asarray(programs.eval_key(p[0])) for p in pending]
+            if group == 1:
+                results = [gather(evaluate(pending[0][1], keys[0]))]
+            else:
+                pad = group - len(pending)  # a short group: the last copy again, discarded
+                snaps = tuple([p[1] for p in pending] + [pending[-1][1]] * pad)
+                evals, traces = gather(evaluate(snaps, np.stack(keys + [keys[-1]] * pad)))
+                results = [
+                    jax.tree.map(lambda x, g=g: x[g], (evals, traces)) for g in range(len(pending))
+                ]
+            for (env_steps, _, sums, sps, wall), (evals, traces) in zip(
+                pending, results, strict=True
+            ):
+                if run_dir is not None and traces and lead:
+                    _save_latents(run_dir / "latents", env_steps, cfg, traces)
+                if wall is None:  # eval_group 1: the row's time includes its evaluation
+                    wall = time.perf_counter() - t_start
+                rows = _rows(cfg, programs.agent, env_steps, sums, evals, sps, wall)
+                rows_all.extend(rows)
+                if run_log is not None:
+                    run_log.write(rows)
+                success = np.mean([r["success_eval_goal"] for r in rows])
+                if bar is not None:
+                    bar.update(env_steps, sps, success)
+                else:
+                    log(
+                        f"env steps {env_steps:>9d}  {sps:8.0f} steps/s  "
+                        f"eval success {success:.2f} (mean of {cfg.seeds} seeds)"
+                        + _progress_extras(rows)
+                    )
+                if stop_when is not None and env_steps < total * n_envs and stop_when(rows):
+                    stop_requested = True
+            pending.clear()
+            return time.perf_counter() - t_eval
+
         try:
             while step < total:
                 n = min((step // per_interval + 1) * per_interval, total) - step
                 t0 = time.perf_counter()
                 if limit and step_s is not None:
-                    predicted = forecast_interval_s(step_s, overhead_s, n)
+                    predicted = forecast_interval_s(step_s, overhead_s + eval_s, n)
                     stop = t0 - t_call + predicted > limit
                     if jax.process_count() > 1:  # one decision (process 0's clock) for all
                         from jax.experimental import multihost_utils
@@ -751,6 +832,8 @@ def make_train(config: TrainConfig, env=None, agent=None):
                             f"{total * n_envs} (the next interval would end at "
                             f"{t0 - t_call + predicted:.0f} s); run the same command to resume"
                         )
+                        if pending:  # their evaluation was reserved in the forecast
+                            evaluate_pending()
                         t_save = time.perf_counter()
                         if save_unless_saved(state, step, last_ckpt) != last_ckpt:
                             last_ckpt = step
@@ -771,35 +854,26 @@ def make_train(config: TrainConfig, env=None, agent=None):
                     env_steps,
                     None if last_ckpt is None else last_ckpt * n_envs,
                 )
-                evals, traces = gather(
-                    evaluate(state.seeds.agent, np.asarray(programs.eval_key(env_steps)))
-                )
-                if run_dir is not None and traces and lead:
-                    _save_latents(run_dir / "latents", env_steps, cfg, traces)
                 sps = n * n_envs * cfg.seeds / dt
-                rows = _rows(
-                    cfg, programs.agent, env_steps, sums, evals, sps, time.perf_counter() - t_start
-                )
-                rows_all += rows
+                if group == 1:  # evaluated now, on the state itself
+                    pending.append((env_steps, state.seeds.agent, sums, sps, None))
+                else:  # a copy: the next interval takes the state
+                    agents = programs.snapshot(state.seeds.agent)
+                    pending.append((env_steps, agents, sums, sps, time.perf_counter() - t_start))
                 intervals_done += 1
-                if run_log is not None:
-                    run_log.write(rows)
-                if checkpointer is not None and (
+                save = checkpointer is not None and (
                     intervals_done % cfg.checkpoint_every == 0 or step == total
-                ):
+                )
+                # A group is evaluated when full, at the end, before a checkpoint, and after
+                # the first interval (which measures an evaluation for the forecast).
+                spent_s = 0.0
+                if len(pending) >= group or step == total or save or eval_s is None:
+                    spent_s = eval_s = evaluate_pending()
+                if save:
                     checkpointer.save(step, state, {"env_steps": env_steps, "step": step})
                     last_ckpt = step
-                step_s, overhead_s = dt / n, time.perf_counter() - t0 - dt
-                success = np.mean([r["success_eval_goal"] for r in rows])
-                if bar is not None:
-                    bar.update(env_steps, sps, success)
-                else:
-                    log(
-                        f"env steps {env_steps:>9d}  {sps:8.0f} steps/s  "
-                        f"eval success {success:.2f} (mean of {cfg.seeds} seeds)"
-                        + _progress_extras(rows)
-                    )
-                if stop_when is not None and step < total and stop_when(rows):
+                step_s, overhead_s = dt / n, time.perf_counter() - t0 - dt - spent_s
+                if stop_requested and step < total:
                     last_ckpt = save_unless_saved(state, step, last_ckpt)
                     log(f"stop_when: stopped at env step {env_steps} of {total * n_envs}")
                     train.stopped_early = True
@@ -952,14 +1026,14 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
     if not path.exists() or latest_step(run_dir / "checkpoints") is None:
         return
     saved = read_config(path)
-    ignored = ("steps", "run", "runs_dir", "time_limit", "devices", "distributed")
+    ignored = ("steps", "run", "runs_dir", "time_limit", "devices", "distributed", "eval_group")
     ignored += ("env.dof_padding",)
     diff = [k for k in changed_fields(saved, config) if k not in ignored]
     if diff:
         raise ValueError(
             f"run {config.run_name!r} exists at {run_dir} with different {', '.join(diff)}; "
             "allowed: the same options (any steps, time limit, devices, distributed, "
-            "env.dof_padding) to resume, or a new --run"
+            "eval group, env.dof_padding) to resume, or a new --run"
         )
 
 

@@ -124,6 +124,7 @@ def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
         NOISE="0.1",
         EXTRA="--hlps.far-cap 2",
         AGENT="oracle",
+        EVAL_GROUP="4",
     )
     # BUDGET minus the seconds spent so far (< 5 here) minus 40 for the trainer's start,
     # its stop-time checkpoint and the copy-out.
@@ -133,7 +134,7 @@ def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
     assert flags["--batch-size"] == "512"  # 128 gradient samples per env step, 4 x fewer updates
     assert flags["--hlps.encoder-batch"] == "400"
     assert flags["--learning-starts"] == str(60 * 256)
-    assert flags["--hlps.far-cap"] == "2"
+    assert flags["--hlps.far-cap"] == "2" and flags["--eval-group"] == "4"
     assert flags["--agent"] == "oracle" and flags["--run"] == "antpush_oracle_gpu"
     assert (out / "command.txt").read_text().startswith("python3 -m hlps_jax.train")
     # the trainer ran under the cache-key recorder, its log under $OUT
@@ -143,7 +144,7 @@ def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
 
 def test_run_learning_caps_the_trainer_limit_at_540_s(fake_device):
     flags, out = run_learning(fake_device)  # BUDGET 590 by default, for timeout_s 600
-    assert flags["--time-limit"] == "540"
+    assert flags["--time-limit"] == "540" and flags["--eval-group"] == "1"
     assert flags["--num-envs"] == "256" and flags["--seeds"] == "10"
     assert flags["--agent"] == "hlps" and flags["--run"] == "antmaze_hlps_gpu"
     # The stand-in trainer's metrics came back under $OUT.

@@ -586,6 +586,28 @@ def test_hlps_resume_is_bit_identical(hlps_run, tmp_path):
     assert hlps_run["env"].step_traces == 2
 
 
+def test_hlps_eval_group_writes_the_same_rows_and_latents(hlps_run, tmp_path):
+    """eval_group 2 through HLPS's evaluation (its traces, the latents files): the batched
+    program's rows and latents are the one-at-a-time run's. (A checkpoint every interval
+    evaluates each before its save, so each call here holds one real copy and one pad.)"""
+    fn, run_dir = hlps_run["train"], tmp_path / "g"
+    _, rows = fn(run_dir=run_dir, log=lambda *_: None, eval_group=2)
+    for a, b in zip(rows, hlps_run["rows"], strict=True):
+        for k in a:
+            if k not in ("wall_s", "env_steps_per_s"):
+                assert a[k] == b[k] or (np.isnan(a[k]) and np.isnan(b[k])), (k, a, b)
+    files = sorted(p.name for p in (run_dir / "latents").iterdir())
+    assert files == sorted(p.name for p in (hlps_run["dir"] / "latents").iterdir())
+    for name in files:
+        mine, theirs = (
+            np.load(run_dir / "latents" / name),
+            np.load(hlps_run["dir"] / "latents" / name),
+        )
+        assert set(mine.files) == set(theirs.files)
+        for k in mine.files:
+            np.testing.assert_array_equal(mine[k], theirs[k])
+
+
 def test_config_rejects_windows_longer_than_the_warm_up():
     with pytest.raises(ValueError, match="learning_starts 10 is shorter than one HLPS triplet"):
         tiny_config(learning_starts=10).validate()

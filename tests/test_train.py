@@ -225,6 +225,58 @@ def test_stop_when_ends_the_run_after_the_interval_it_accepts_and_resumes(point_
     assert leaves_equal(resumed, point_run["state"])
 
 
+def test_eval_group_evaluates_each_interval_as_alone_in_fewer_calls(point_run, monkeypatch):
+    """eval_group G: the first interval is evaluated alone (it times an evaluation for
+    --time-limit's forecast), later ones G at a time in one batched call, with their own
+    agents' copies and keys: every row and the final state are the G = 1 run's, bit for bit.
+    A --time-limit stop first evaluates the intervals still waiting."""
+    fn, quiet = point_run["train"], (lambda *_: None)
+    programs = fn.programs
+    state1, rows1 = fn(steps=6000, log=quiet)
+    calls = []
+
+    def counted(group):
+        programs.compiled(point_run["state"], group=group)
+        real = programs._group_compiled[group]
+
+        def call(snapshots, keys):
+            calls.append((group, [int(k[1]) for k in np.asarray(keys)]))
+            return real(snapshots, keys)
+
+        programs._group_compiled[group] = call
+
+    def key(env_steps):
+        return int(np.asarray(programs.eval_key(env_steps))[1])
+
+    def same_rows(a, b):
+        assert [(r["env_steps"], r["seed"]) for r in a] == [(r["env_steps"], r["seed"]) for r in b]
+        for x, y in zip(a, b, strict=True):
+            for k in x:
+                if k not in ("wall_s", "env_steps_per_s"):
+                    assert x[k] == y[k] or (np.isnan(x[k]) and np.isnan(y[k])), (k, x, y)
+
+    counted(2)
+    state2, rows2 = fn(steps=6000, log=quiet, eval_group=2)
+    assert calls == [(2, [key(2000)] * 2), (2, [key(4000), key(6000)])]  # the first padded
+    same_rows(rows2, rows1)
+    assert leaves_equal(state2, state1)
+
+    # Stopped by the time limit before the fourth interval: the second and third, waiting
+    # for a group of 3, are evaluated before the stop.
+    forecasts = iter([0.0, 0.0, 1e9])
+    monkeypatch.setattr(train, "forecast_interval_s", lambda *_: next(forecasts))
+    counted(3)
+    calls.clear()
+    logs = []
+    _, rows3 = fn(steps=8000, log=logs.append, eval_group=3, time_limit=1000)
+    assert fn.stopped_early
+    assert calls == [(3, [key(2000)] * 3), (3, [key(4000), key(6000), key(6000)])]
+    same_rows(rows3, rows1)
+    assert any("stopped at env step 6000 of 8000" in line for line in logs)
+    with pytest.raises(ValueError, match=r"eval_group must be >= 1 \(intervals evaluated"):
+        fn(eval_group=0, log=quiet)
+
+
 # The save made to fail below fails in orbax's writer thread (orbax logs its traceback), and
 # under pytest an unraisable asyncio "Event loop is closed" follows at a garbage collection
 # (seen at 53a4bda too, before readers were closed; a script with the same steps shows none).

@@ -60,12 +60,16 @@ args=(--task "$TASK" --agent "$AGENT" --seeds "${SEEDS:-10}" --num-envs "$N"
       --utd "$(python3 -c "print($UPD / $N)")" --batch-size "$((128 * N / UPD))"
       --hlps.encoder-batch "$((100 * N / UPD))" --env.xy-noise "${NOISE:-0.0}"
       --learning-starts "$((60 * N))" --checkpoint-every 1000 --runs-dir "$runs" --run "$run" --quiet
-      --time-limit "$limit" --devices "${DEVICES:-1}")
+      --time-limit "$limit" --devices "${DEVICES:-1}" --eval-group "${EVAL_GROUP:-1}")
 if [ "${LR_SCALE:-1}" != 1 ]; then
   lr() { python3 -c "print($1 * ${LR_SCALE})"; }
   args+=(--hlps.low.actor-lr "$(lr 2e-4)" --hlps.low.critic-lr "$(lr 2e-4)"
          --hlps.encoder-lr "$(lr 1e-4)")
 fi
+# EVAL_GROUP (default 1): evaluate that many intervals' agents in one batched evaluation (the
+# first interval alone); the evaluation is latency-bound, ~22 s of an 87 s interval at
+# 10 x 1 024 on an H100, and G copies cost about what one does (TrainConfig.eval_group).
+# Rows then reach metrics.csv a group at a time, at the latest when --time-limit stops.
 # EXTRA: more trainer flags, e.g. EXTRA="--hlps.far-cap 2" (docs/methods.md, the latent's scale)
 if [ -n "${EXTRA:-}" ]; then read -ra extra <<< "$EXTRA"; args+=("${extra[@]}"); fi
 echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
