@@ -21,7 +21,7 @@ ARGS   ?=
 JAX_CACHE ?= $(CURDIR)/.cache/jax
 CACHE_ENV := $(if $(JAX_CACHE),JAX_COMPILATION_CACHE_DIR=$(JAX_CACHE))
 
-.PHONY: install test bench bench-gp bench-env bench-train bench-devices bench-hlps bench-compile check-walls \
+.PHONY: install test bench bench-gp bench-env bench-train bench-devices bench-hlps bench-compile bench-eval check-walls \
 	check-learning \
 	train eval paper figures lint clean
 
@@ -36,7 +36,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=15 tests
 
-bench: bench-gp bench-env bench-train bench-devices bench-hlps bench-compile
+bench: bench-gp bench-env bench-train bench-devices bench-hlps bench-compile bench-eval
 
 bench-gp: $(STAMP)
 	$(PY) -m experiments.bench_gp
@@ -57,6 +57,10 @@ bench-hlps: $(STAMP)
 # the trainer's compile time, cold vs warm XLA compilation cache, same run
 bench-compile: $(STAMP)
 	$(PY) -m experiments.bench_compile
+
+# the evaluation's cost against the snapshots it evaluates at once (eval_group), same run
+bench-eval: $(STAMP)
+	$(PY) -m experiments.bench_eval --task antmaze --seeds 1 --episodes 2 --repeats 1
 
 # HLPS on the point-mass U-maze: prints its curve, exit 0 at >= 0.8 eval success.
 check-learning: $(STAMP)

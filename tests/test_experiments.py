@@ -192,6 +192,34 @@ def test_bench_compile_flag_rows_are_ratios_to_the_first_set(monkeypatch, tmp_pa
     assert rows[1]["success_eval_goal"] == [0.5, 0.5]
 
 
+def test_bench_eval_rows_and_bad_input(capsys, tmp_path):
+    """bench_eval: G = 1 and each G of --groups in one run, the first snapshot of a group
+    evaluated as G = 1 evaluates it (same key, same episodes); bad --groups, --seeds,
+    --repeats exit 2 naming them, before anything runs."""
+    import jax
+
+    from experiments import bench_eval
+
+    rows, setup = bench_eval.run("pointmaze", "hlps", 1, 2, [2], 1)
+    assert [r["group"] for r in rows] == [1, 2]
+    assert rows[0]["per_snapshot_ratio"] == 1.0
+    assert rows[1]["per_snapshot_s"] == pytest.approx(rows[1]["median_s"] / 2)
+    assert rows[1]["episodes_per_call"] == 2 * rows[0]["episodes_per_call"] == 2 * 1 * 2 * 2
+    assert rows[0]["success_random_goal"] == rows[1]["success_random_goal"]
+    assert setup["episode_length"] == 100 and setup["eval_episodes"] == 2
+    for argv, msg in [
+        (["--groups", "1,4"], "--groups '1,4': allowed a comma list of integers >= 2"),
+        (["--groups", "x"], "allowed a comma list"),
+        (["--seeds", "0", "--repeats", "0"], "--seeds, --repeats: must be >= 1"),
+    ]:
+        with pytest.raises(SystemExit) as err:
+            bench_eval.main(["--out", str(tmp_path), *argv])
+        assert err.value.code == 2
+        assert msg in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+    assert jax.config.jax_enable_compilation_cache  # refused before switching it off
+
+
 def test_bench_hlps_rejects_bad_rows_before_timing_any(capsys, tmp_path):
     """A bad --variant or --methods exits 2 naming it, before a row runs or a JSON is written
     (the checks used to come after the per-N rows), and before it switches the process's
