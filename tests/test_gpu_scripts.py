@@ -31,6 +31,10 @@ if [ "$1" = -c ] && [[ "$2" == print* ]]; then exec {sys.executable} "$@"; fi
 if [ "$1" = -m ] && [ "$2" = experiments.cache_keys ] && [ "$3" = run ] && [ "$6" = -- ]; then
   echo "$5" > "$FAKE_TRAIN_ARGS.keylog"; set -- -m "$7" "${{@:8}}"
 fi
+# bench_eval (run_eval.sh): record its arguments
+if [ "$1" = -m ] && [ "$2" = experiments.bench_eval ]; then
+  shift 2; printf '%s\\n' "$@" > "$FAKE_TRAIN_ARGS"; echo "G  s per call"; exit 0
+fi
 if [ "$1" = -m ] && [ "$2" = hlps_jax.train ]; then
   shift 2; printf '%s\\n' "$@" > "$FAKE_TRAIN_ARGS"
   while [ $# -gt 0 ]; do
@@ -140,6 +144,31 @@ def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
     # the trainer ran under the cache-key recorder, its log under $OUT
     keylog = (fake_device[2] / "train_args.txt.keylog").read_text().strip()
     assert keylog == str(out / "cache_keys.jsonl")
+
+
+def test_run_eval_passes_its_groups_to_the_benchmark(fake_device):
+    """run_eval.sh's defaults and EVAL_GROUPS reach bench_eval (a variable named GROUPS
+    would not: bash keeps that name for the user's group ids)."""
+    root, bin_dir, tmp_path = fake_device
+    shutil.copy(GPU / "run_eval.sh", root / "experiments" / "gpu" / "run_eval.sh")
+    args_file = tmp_path / "train_args.txt"
+    for extra, groups in [({}, "4,8"), ({"EVAL_GROUPS": "2,16"}, "2,16")]:
+        env = {
+            "PATH": f"{bin_dir}:{os.environ['PATH']}",
+            "HOME": str(tmp_path),
+            "OUT": str(tmp_path / "out"),
+            "FAKE_TRAIN_ARGS": str(args_file),
+            **extra,
+        }
+        proc = subprocess.run(
+            ["bash", "experiments/gpu/run_eval.sh"], cwd=root, env=env, capture_output=True,
+            text=True, timeout=60,
+        )  # fmt: skip
+        assert proc.returncode == 0 and "bench_eval rc=0" in proc.stdout, proc.stdout
+        words = args_file.read_text().split("\n")
+        flags = {w: words[i + 1] for i, w in enumerate(words[:-1]) if w.startswith("--")}
+        assert flags["--groups"] == groups and flags["--task"] == "antmaze"
+        assert flags["--seeds"] == "10" and flags["--out"] == str(tmp_path / "out")
 
 
 def test_run_learning_caps_the_trainer_limit_at_540_s(fake_device):
