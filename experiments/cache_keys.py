@@ -25,6 +25,7 @@ import json
 import logging
 import runpy
 import sys
+import threading
 from pathlib import Path
 
 PREFIX = "get_cache_key hash of serialized "
@@ -35,17 +36,22 @@ class CacheKeyError(ValueError):
 
 
 class _Parts(logging.Handler):
-    """Collects one key's part hashes from jax's debug lines."""
+    """Collects each key's part hashes from jax's debug lines, per thread (the trainer
+    compiles its programs in parallel threads, each computing its own key); passes every
+    record above DEBUG on to the loggers above, as if it had propagated."""
 
-    def __init__(self):
+    def __init__(self, parent: logging.Logger | None):
         super().__init__(logging.DEBUG)
-        self.parts: dict[str, str] = {}
+        self.parent = parent
+        self.parts: dict[int, dict[str, str]] = {}
 
     def emit(self, record):
         message = record.getMessage()
         if message.startswith(PREFIX):
             name, _, digest = message.removeprefix(PREFIX).rpartition(": ")
-            self.parts[name] = digest
+            self.parts.setdefault(record.thread, {})[name] = digest
+        elif record.levelno > logging.DEBUG and self.parent is not None:
+            self.parent.handle(record)
 
 
 def record(path: str | Path) -> bool:
@@ -62,17 +68,25 @@ def record(path: str | Path) -> bool:
     if original is None or not hasattr(cache_key, "logger"):
         print("cache_keys: not recorded, this jax's cache_key has no get/logger", file=sys.stderr)
         return False
-    handler = _Parts()
-    cache_key.logger.addHandler(handler)
-    cache_key.logger.setLevel(logging.DEBUG)
-    cache_key.logger.propagate = False  # the parts go to the file, not to the run's log
+    logger = cache_key.logger
+    handler = _Parts(logger.parent)
+    logger.addHandler(handler)
+    # DEBUG makes jax hash each part a second time, for its log line (the computation's
+    # bytecode included: a fraction of a second per program next to its compile).
+    logger.setLevel(logging.DEBUG)
+    logger.propagate = False  # the parts go to the file, the rest up through the handler
     out = Path(path)
+    lock = threading.Lock()
 
     def get(*args, **kwargs):
-        handler.parts = {}
-        key = original(*args, **kwargs)
-        with open(out, "a") as f:
-            f.write(json.dumps({"key": key, "parts": handler.parts}) + "\n")
+        me = threading.get_ident()
+        handler.parts[me] = {}
+        try:
+            key = original(*args, **kwargs)
+        finally:
+            parts = handler.parts.pop(me, {})
+        with lock, open(out, "a") as f:
+            f.write(json.dumps({"key": key, "parts": parts}) + "\n")
         return key
 
     cache_key.get = get
@@ -168,7 +182,10 @@ def main(argv=None) -> int:
             runpy.run_module(args.module, run_name="__main__", alter_sys=True)
         except SystemExit as exit_:  # the module's own exit status is the command's
             code = exit_.code
-            return code if isinstance(code, int) else (0 if code is None else 1)
+            if code is None or isinstance(code, int):
+                return code or 0
+            print(code, file=sys.stderr)  # sys.exit("message"), as Python would print it
+            return 1
         return 0
     try:
         rows = compare(read(args.a), read(args.b))

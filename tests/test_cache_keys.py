@@ -15,12 +15,24 @@ from experiments import cache_keys
 ROOT = Path(__file__).resolve().parents[1]
 PROGRAM = """
 import sys
+from concurrent.futures import ThreadPoolExecutor
 import jax
 import jax.numpy as jnp
 n = int(sys.argv[1])
 def f(x):
     return jnp.sin(x) @ x
 print(float(jax.jit(f)(jnp.ones((n, n))).sum()))
+# six programs of different sizes, compiled one by one or in six threads (as the trainer
+# compiles its programs): each key's parts must be its own program's
+def lowered(i):
+    return jax.jit(lambda x: jnp.tanh(x @ x.T) * i).lower(jnp.ones((n + i, 3)))
+if len(sys.argv) > 3:
+    lows = [lowered(i) for i in range(6)]
+    if sys.argv[3] == "threads":
+        with ThreadPoolExecutor(6) as pool:
+            list(pool.map(lambda low: low.compile(), lows))
+    else:
+        [low.compile() for low in lows]
 sys.exit(int(sys.argv[2]))
 """
 
@@ -34,8 +46,10 @@ def logs(tmp_path_factory):
     (tmp / "tiny_prog.py").write_text(PROGRAM)
     out = {}
     runs = [("base", 4, 0, ""), ("flag", 4, 3, "--xla_cpu_enable_fast_math=false"),
-            ("shape", 5, 0, ""), ("again", 4, 0, ""), ("moved", 4, 0, "")]  # fmt: skip
+            ("shape", 5, 0, ""), ("again", 4, 0, ""), ("moved", 4, 0, ""),
+            ("one_by_one", 4, 0, ""), ("threads", 4, 0, "")]  # fmt: skip
     for name, n, code, flags in runs:
+        mode = [name] if name in ("one_by_one", "threads") else []
         env = {
             **os.environ,
             "PYTHONPATH": f"{tmp}{os.pathsep}{ROOT}",
@@ -47,7 +61,7 @@ def logs(tmp_path_factory):
         log = tmp / f"{name}.jsonl"
         proc = subprocess.run(
             [sys.executable, "-m", "experiments.cache_keys", "run", "--log", str(log),
-             "--", "tiny_prog", str(n), str(code)],
+             "--", "tiny_prog", str(n), str(code), *mode],
             env=env, capture_output=True, text=True, timeout=300,
         )  # fmt: skip
         (tmp / ("elsewhere" if name == "moved" else "cc")).rename(tmp / f"cc-{name}")
@@ -98,6 +112,14 @@ def test_compare_names_the_part_that_differs(logs, capsys):
     assert cache_keys.main(["compare", str(logs["base"][0]), str(logs["flag"][0])]) == 0
     out = capsys.readouterr().out
     assert "| jit_f | differs | XLA flags" in out
+
+
+def test_programs_compiled_in_threads_keep_their_own_parts(logs):
+    one, threads = (cache_keys.read(logs[k][0]) for k in ("one_by_one", "threads"))
+    by_key = {p["key"]: p["parts"] for p in one}
+    assert len(threads) == len(one) and len({p["parts"]["computation"] for p in one}) >= 6
+    for p in threads:  # the same key, with the same parts as when compiled alone
+        assert p["parts"] == by_key[p["key"]], p["key"]
 
 
 def test_bad_logs_are_refused_with_what_is_allowed(tmp_path, capsys):
