@@ -70,6 +70,7 @@ def run(task, agent, seeds, episodes, groups, repeats, on_row=None) -> tuple[lis
         if g > 1:  # the first snapshot's, whose key is G = 1's: the same episodes
             metrics = jax.tree.map(lambda x: x[0], metrics)
         success = float(np.mean(metrics["success_random_goal"]))
+        episode_return = float(np.mean(metrics["return_random_goal"]))
         base = timing["median_s"] if g == 1 else base
         per = timing["median_s"] / g
         rows.append(
@@ -82,7 +83,9 @@ def run(task, agent, seeds, episodes, groups, repeats, on_row=None) -> tuple[lis
                 "per_snapshot_ratio": per / base,
                 "episodes_per_call": g * seeds * 2 * episodes,
                 "env_steps_per_call": g * seeds * 2 * episodes * programs.env.episode_length,
-                "success_random_goal": success,  # the first snapshot's, seeds' mean
+                # the first snapshot's, mean over seeds: the same episodes at every G
+                "success_random_goal": success,
+                "return_random_goal": episode_return,
             }
         )
         if on_row is not None:

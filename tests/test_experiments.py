@@ -205,7 +205,8 @@ def test_bench_eval_rows_and_bad_input(capsys, tmp_path):
     assert rows[0]["per_snapshot_ratio"] == 1.0
     assert rows[1]["per_snapshot_s"] == pytest.approx(rows[1]["median_s"] / 2)
     assert rows[1]["episodes_per_call"] == 2 * rows[0]["episodes_per_call"] == 2 * 1 * 2 * 2
-    assert rows[0]["success_random_goal"] == rows[1]["success_random_goal"]
+    # (the untrained agent reaches no goal: the returns tell the episodes apart)
+    assert rows[0]["return_random_goal"] == rows[1]["return_random_goal"] < 0
     assert setup["episode_length"] == 100 and setup["eval_episodes"] == 2
     for argv, msg in [
         (["--groups", "1,4"], "--groups '1,4': allowed a comma list of integers >= 2"),
