@@ -231,8 +231,9 @@ def collect_run(
             "runs": {},
         }
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:00+00:00")
-    total = wall_s + sum(wall for wall, _ in resumed_from)
-    total = round(total, 1)
+    total = wall_s
+    if resumed_from:  # a sum of floats: keep it to the 0.1 s the walls are given in
+        total = round(wall_s + sum(wall for wall, _ in resumed_from), 1)
     manifest.setdefault("runs", {})[key] = {
         "wall_s": int(total) if float(total).is_integer() else total,
         "steps": run["steps"],

@@ -129,14 +129,17 @@ class TrainConfig:
     (default 1: each interval's right after it). An evaluation's 2 × ``eval_episodes``
     episodes per seed step one env step at a time, so on a GPU it is latency-bound (≈ 22 s of
     an 87 s interval at 10 × 1 024 on an H100) and G snapshots cost about what one does.
-    With G > 1 each interval ends with a copy of the agents; the copies are evaluated
-    together after every G-th interval (the first interval's alone, which measures the
-    cost for ``time_limit``'s forecast), and before every checkpoint, a ``time_limit`` stop
-    and the run's end, so checkpoints and ``metrics.csv`` are those of G = 1 (each row's
+    With G > 1 each interval ends with a copy of the agents; the first interval is
+    evaluated alone (it measures the cost for ``time_limit``'s forecast), later ones in
+    groups that end at intervals G + 1, 2G + 1, …, and a group is cut short before every
+    checkpoint, a ``time_limit`` stop, a divergence error and the run's end. Checkpoints and
+    ``metrics.csv`` are those of G = 1, bit for bit on the CPU (tested; each row's
     evaluation uses its interval's agents and key; ``wall_s`` is then the interval's end,
     not its evaluation's). The rows of a group are written when it is evaluated, and
-    ``stop_when`` sees them then. Not part of a run's identity. Tested on one device; on a
-    mesh the copies keep the agents' shardings (not yet run there).
+    ``stop_when`` sees them then, so a stop comes at the group's end, up to G - 1 intervals
+    later than with G = 1. Not part of a run's identity. What it saves on a GPU is a
+    prediction until ``make bench-eval`` has run there. Tested on one device; on a mesh the
+    copies keep the agents' shardings (not yet run there).
     ``distributed``: start JAX's distributed runtime first (``jax.distributed.initialize``;
     coordinator ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID``, or a
     cluster JAX detects, e.g. SLURM), so that ``devices="all"`` spans every host; process 0

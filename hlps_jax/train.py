@@ -660,11 +660,13 @@ def _rows(config, agent, env_steps, sums, evals, sps, wall):
 
 def make_train(config: TrainConfig, env=None, agent=None):
     """``train(rng=None, run_dir=None, progress=False, log=print, steps=None,
-    time_limit=None, stop_when=None) → (TrainState, rows)``; ``steps`` and ``time_limit``
-    override the config's (same compiled programs). ``stop_when(rows) → bool``, called on
-    each interval's rows (one per seed) after its evaluation (all but the last interval's,
-    which ends the run anyway), ends the run there when it returns True (with a checkpoint
-    where there is a ``run_dir``), e.g. once a learning check has passed.
+    time_limit=None, stop_when=None, eval_group=None) → (TrainState, rows)``; ``steps``,
+    ``time_limit`` and ``eval_group`` override the config's (same compiled training
+    programs). ``stop_when(rows) → bool``, called on each interval's rows (one per seed)
+    after its evaluation (all but the last interval's, which ends the run anyway), ends the
+    run there when it returns True (with a checkpoint where there is a ``run_dir``), e.g.
+    once a learning check has passed; with ``eval_group`` G > 1 it is called when a group
+    is evaluated, so the run stops at the group's end.
     ``train.stopped_early`` is set after each call: True when the time limit or
     ``stop_when`` ended it before ``steps``.
 
@@ -848,12 +850,17 @@ def make_train(config: TrainConfig, env=None, agent=None):
                 dt = time.perf_counter() - t0
                 step += n
                 env_steps = step * n_envs
-                _finite_or_raise(
-                    sums,
-                    metric_keys,
-                    env_steps,
-                    None if last_ckpt is None else last_ckpt * n_envs,
-                )
+                try:
+                    _finite_or_raise(
+                        sums,
+                        metric_keys,
+                        env_steps,
+                        None if last_ckpt is None else last_ckpt * n_envs,
+                    )
+                except TrainingDiverged:
+                    if pending:  # the intervals before it, as G = 1 would have written them
+                        evaluate_pending()
+                    raise
                 sps = n * n_envs * cfg.seeds / dt
                 if group == 1:  # evaluated now, on the state itself
                     pending.append((env_steps, state.seeds.agent, sums, sps, None))

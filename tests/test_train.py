@@ -360,6 +360,26 @@ def test_non_finite_loss_stops_the_run_and_keeps_the_last_checkpoint(tmp_path):
     assert checkpoint.Checkpointer(tmp_path / "nan" / "checkpoints").all_steps() == [25]
 
 
+def test_a_divergence_with_eval_group_still_writes_the_intervals_before_it(tmp_path):
+    """eval_group 3: the NaN shows in the fourth interval, while the second and third wait
+    for their group; they are evaluated and written before the error, as G = 1 would."""
+
+    class NaNAfter(envs.PointEnv):
+        def step(self, state, action):
+            out = super().step(state, action)
+            bad = state.info["t"] >= 40
+            return out.replace(reward=jnp.where(bad, jnp.nan, out.reward))
+
+    cfg = point_config(seeds=1, steps=400, eval_every=48, learning_starts=0, eval_episodes=1,
+                       checkpoint_every=1000, eval_group=3)  # fmt: skip
+    cfg = with_overrides(cfg, {"env": {"episode_length": 200}})
+    fn = train.make_train(cfg, NaNAfter(episode_length=200))
+    with pytest.raises(train.TrainingDiverged, match="non-finite critic_loss.*env step 192"):
+        fn(run_dir=tmp_path / "nan", log=lambda *_: None)
+    with open(tmp_path / "nan" / "metrics.csv") as f:
+        assert [int(r["env_steps"]) for r in csv.DictReader(f)] == [48, 96, 144]
+
+
 def _cli(*args, cwd):
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     return subprocess.run(
