@@ -138,8 +138,9 @@ class TrainConfig:
     not its evaluation's). The rows of a group are written when it is evaluated, and
     ``stop_when`` sees them then, so a stop comes at the group's end, up to G - 1 intervals
     later than with G = 1. Not part of a run's identity. What it saves on a GPU is a
-    prediction until ``make bench-eval`` has run there. Tested on one device; on a mesh the
-    copies keep the agents' shardings (not yet run there).
+    prediction until ``make bench-eval`` has run there. Tested on one device and on the
+    2 × 2 CPU mesh (4 forced devices: G = 2's rows equal G = 1's bit for bit); the copies
+    keep the agents' shardings.
     ``distributed``: start JAX's distributed runtime first (``jax.distributed.initialize``;
     coordinator ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID``, or a
     cluster JAX detects, e.g. SLURM), so that ``devices="all"`` spans every host; process 0

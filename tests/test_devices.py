@@ -1,8 +1,9 @@
 """Seeds and envs sharded over devices (``--devices``) and over processes (``--distributed``):
 the same per-seed results as one device up to float tolerance, the state really spread over
 the ``("seeds", "envs")`` mesh (2 seeds x 4 envs on 4 devices: 2 x 2, so both axes are
-split), resume bit-identical on one host and working across processes; bad device counts
-are refused. Everything runs in fresh interpreters: on one host with
+split), resume bit-identical on one host and working across processes, grouped evaluation
+(``eval_group``) on the mesh as one at a time; bad device counts are refused. Everything runs
+in fresh interpreters: on one host with
 ``--xla_force_host_platform_device_count=4`` (XLA's flag must be set before JAX starts), and
 as two local processes with two CPU devices each, joined by ``jax.distributed`` (gloo)."""
 
@@ -14,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,6 +39,9 @@ for devices in ("1", "4"):
         pairs = zip(jax.tree.leaves(resumed), jax.tree.leaves(state))
         out["resume_identical"] = all(bool(np.array_equal(a, b)) for a, b in pairs)
         out["resumed_devices"] = sorted(d.id for d in resumed.seeds.rng.sharding.device_set)
+        _, grouped = fn(log=lambda *_: None, eval_group=2)  # the snapshots' program on the mesh
+        out["grouped_rows"] = [{k: float(v) for k, v in r.items() if isinstance(v, (int, float))}
+                               for r in grouped]
     out[devices] = {
         "devices": sorted(d.id for d in state.seeds.rng.sharding.device_set),
         "step_devices": sorted(d.id for d in state.step.sharding.device_set),
@@ -99,6 +104,20 @@ def test_seeds_and_envs_sharded_over_four_devices_match_one_device_and_resume(on
     _close(out["1"]["rows"], out["4"]["rows"], rtol=1e-3)
     assert "only 4 cpu device(s); allowed: 'all' or 1..4" in out["too_many"]
     assert out["resume_identical"] and out["resumed_devices"] == [0, 1, 2, 3]
+
+
+def test_eval_group_on_the_mesh_gives_the_rows_of_one_at_a_time(one_host):
+    """eval_group 2 on the 2 x 2 mesh: the agents' copies keep their shardings and the
+    batched evaluation gives each interval's rows as G = 1 on the mesh did, bit for bit."""
+    timing = ("wall_s", "env_steps_per_s")
+    alone, grouped = (
+        [{k: v for k, v in r.items() if k not in timing} for r in rows]
+        for rows in (one_host["4"]["rows"], one_host["grouped_rows"])
+    )
+    order = [(r["env_steps"], r["seed"]) for r in grouped]
+    assert order == [(1000, 0), (1000, 1), (2000, 0), (2000, 1)]
+    assert "success_eval_goal" in grouped[0] and len(grouped[0]) > 10
+    np.testing.assert_equal(grouped, alone)  # NaNs (no update yet) count as equal
 
 
 def _two_processes(run_dir: Path, steps: int) -> list[str]:
