@@ -162,6 +162,25 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _check_run(module: str, log: Path) -> None:
+    """``run``'s arguments: a module Python can import and a log in an existing folder."""
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):  # a missing parent package, an empty or relative name
+        found = False
+    if not found:
+        raise CacheKeyError(
+            f"module {module!r} not found; give one that `python -m MODULE` runs, "
+            "e.g. hlps_jax.train"
+        )
+    if log.is_dir() or not log.parent.is_dir():
+        raise CacheKeyError(
+            f"--log {log}: a file to append to, in an existing folder (not a folder itself)"
+        )
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -176,6 +195,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.command == "run":
         module_args = args.args[1:] if args.args[:1] == ["--"] else args.args
+        try:  # before the run: a bad log path would otherwise fail inside jax's compile
+            _check_run(args.module, args.log)
+        except CacheKeyError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
         record(args.log)
         sys.argv = [args.module, *module_args]
         try:

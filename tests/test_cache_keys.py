@@ -131,3 +131,19 @@ def test_bad_logs_are_refused_with_what_is_allowed(tmp_path, capsys):
     bad.write_text('{"key": "jit_f-abc", "parts": {}}\n{"key": 3}\n')
     assert cache_keys.main(["compare", str(good), str(bad)]) == 2
     assert "bad.jsonl:2: not a cache-key line" in capsys.readouterr().err
+
+
+def test_run_refuses_a_missing_module_or_log_folder_before_running(tmp_path, capsys):
+    """A bad module or a log in no folder exits 2 with what is allowed, writing nothing
+    (a log path that fails later would fail inside jax's compile, killing the run)."""
+    log = tmp_path / "keys.jsonl"
+    assert cache_keys.main(["run", "--log", str(log), "--", "no_such_module_xyz"]) == 2
+    assert "module 'no_such_module_xyz' not found" in capsys.readouterr().err
+    assert cache_keys.main(["run", "--log", str(log), "--", "no_such_pkg.sub"]) == 2
+    assert "not found" in capsys.readouterr().err
+    missing = tmp_path / "nowhere" / "keys.jsonl"
+    assert cache_keys.main(["run", "--log", str(missing), "--", "json.tool"]) == 2
+    assert "in an existing folder" in capsys.readouterr().err
+    assert cache_keys.main(["run", "--log", str(tmp_path), "--", "json.tool"]) == 2
+    assert "not a folder itself" in capsys.readouterr().err
+    assert not log.exists() and not missing.parent.exists()
