@@ -229,7 +229,8 @@ def test_eval_group_evaluates_each_interval_as_alone_in_fewer_calls(point_run, m
     """eval_group G: the first interval is evaluated alone (it times an evaluation for
     --time-limit's forecast), later ones G at a time in one batched call, with their own
     agents' copies and keys: every row and the final state are the G = 1 run's, bit for bit.
-    A --time-limit stop first evaluates the intervals still waiting."""
+    A --time-limit stop first evaluates the intervals still waiting; a stop_when stop comes
+    at the end of the group whose rows it accepted."""
     fn, quiet = point_run["train"], (lambda *_: None)
     programs = fn.programs
     state1, rows1 = fn(steps=6000, log=quiet)
@@ -273,6 +274,22 @@ def test_eval_group_evaluates_each_interval_as_alone_in_fewer_calls(point_run, m
     assert calls == [(3, [key(2000)] * 3), (3, [key(4000), key(6000), key(6000)])]
     same_rows(rows3, rows1)
     assert any("stopped at env step 6000 of 8000" in line for line in logs)
+
+    # stop_when sees a group's rows when the group is evaluated: accepting the 4000 rows
+    # (which wait for 6000's) stops the run at the group's end, 6000, with G = 1's rows.
+    seen = []
+
+    def accept_at_4000(rows):
+        seen.append(rows[0]["env_steps"])
+        return rows[0]["env_steps"] >= 4000
+
+    calls.clear()
+    logs.clear()
+    _, rows4 = fn(steps=8000, log=logs.append, eval_group=2, stop_when=accept_at_4000)
+    assert fn.stopped_early and seen == [2000, 4000, 6000]
+    assert calls == [(2, [key(2000)] * 2), (2, [key(4000), key(6000)])]
+    same_rows(rows4, rows1)
+    assert any("stop_when: stopped at env step 6000 of 8000" in line for line in logs)
     with pytest.raises(ValueError, match=r"eval_group must be >= 1 \(intervals evaluated"):
         fn(eval_group=0, log=quiet)
 
