@@ -128,9 +128,11 @@ class TrainConfig:
     ``eval_group``: evaluate this many intervals' policies in one batched evaluation program
     (default 1: each interval's right after it). An evaluation's 2 × ``eval_episodes``
     episodes per seed step one env step at a time, so on a GPU it is latency-bound (≈ 22 s of
-    an 87 s interval at 10 × 1 024 on an H100) and G snapshots cost about what one does.
+    an 87 s interval at 10 × 1 024 on an H100) and G snapshots should cost about what one
+    does (on the 2-core CPU four cost 1.9 × one: BENCHMARKS.md, "Grouped evaluation").
     With G > 1 each interval ends with a copy of the agents; the first interval is
-    evaluated alone (it measures the cost for ``time_limit``'s forecast), later ones in
+    evaluated alone (it measures the cost for ``time_limit``'s forecast; the G program runs
+    it padded with copies of itself, as it does a group cut short), later ones in
     groups that end at intervals G + 1, 2G + 1, …, and a group is cut short before every
     checkpoint, a ``time_limit`` stop, a divergence error and the run's end. Checkpoints and
     ``metrics.csv`` are those of G = 1, bit for bit on the CPU (tested; each row's
