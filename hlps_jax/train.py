@@ -827,15 +827,16 @@ def make_train(config: TrainConfig, env=None, agent=None):
 
                         stop = bool(multihost_utils.broadcast_one_to_all(np.bool_(stop)))
                     if stop:
-                        # Logged before the checkpoint's save, which can take seconds (10
-                        # seeds' buffers): a command killed during it still shows why it stopped.
+                        if pending:  # their evaluation was reserved in the forecast
+                            evaluate_pending()
+                        # Logged after the rows it stops behind, before the checkpoint's save,
+                        # which can take seconds (10 seeds' buffers): a command killed during
+                        # it still shows why it stopped.
                         log(
                             f"time limit {limit:g} s: stopped at env step {step * n_envs} of "
                             f"{total * n_envs} (the next interval would end at "
                             f"{t0 - t_call + predicted:.0f} s); run the same command to resume"
                         )
-                        if pending:  # their evaluation was reserved in the forecast
-                            evaluate_pending()
                         t_save = time.perf_counter()
                         if save_unless_saved(state, step, last_ckpt) != last_ckpt:
                             last_ckpt = step

@@ -273,7 +273,10 @@ def test_eval_group_evaluates_each_interval_as_alone_in_fewer_calls(point_run, m
     assert fn.stopped_early
     assert calls == [(3, [key(2000)] * 3), (3, [key(4000), key(6000), key(6000)])]
     same_rows(rows3, rows1)
-    assert any("stopped at env step 6000 of 8000" in line for line in logs)
+    # The stop line follows the rows it stopped behind (it came before them once).
+    stop_line = [i for i, line in enumerate(logs) if "stopped at env step 6000 of 8000" in line]
+    row_lines = [i for i, line in enumerate(logs) if line.split()[:3] == ["env", "steps", "6000"]]
+    assert len(stop_line) == 1 and len(row_lines) == 1 and row_lines[0] < stop_line[0], logs
 
     # stop_when sees a group's rows when the group is evaluated: accepting the 4000 rows
     # (which wait for 6000's) stops the run at the group's end, 6000, with G = 1's rows.
