@@ -9,9 +9,15 @@ thirty-second session: all three programs compiled again on another H100 host).
 ``--log``, one JSON line per program: ``{"key": "jit__interval_full-<hash>", "parts":
 {"computation": <hash>, "jax_lib version": …, "backend version": …, "XLA flags": …,
 "compile_options": …, "accelerator_config": …, …}}``, each part's own SHA-256 as jax's
-``cache_key`` module logs it at DEBUG. ``compare`` matches the programs of two logs by name
-(in order, for a name compiled more than once) and prints, per program, the key's parts that
-differ (a Markdown table); programs only one log has are named.
+``cache_key`` module logs it at DEBUG. Each line also has ``"accelerator": {"sha256", "text"}``:
+the SHA-256 of the devices' serialized topology, which is what the ``accelerator_config``
+part hashes, and its printable strings (on a GPU the card's memory, clocks, CUDA, driver
+and the host CPU's LLVM target; on the CPU the target and its features). ``compare`` matches
+the programs of two logs by name (in order, for a name compiled more than once) and prints,
+per program, the key's parts that differ (a Markdown table); programs only one log has are
+named. Where ``accelerator_config`` differs, it prints the topology strings that only one
+log has (the thirty-fifth session: a carried cache missed on a new machine start of the
+same card type on that part alone).
 
 It reads jax's private ``jax._src.cache_key`` (its ``get`` and its debug lines). Where a jax
 version lacks them, ``run`` says so on stderr and runs the module unrecorded: a diagnostic
@@ -21,8 +27,10 @@ never costs a learning run.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
+import re
 import runpy
 import sys
 import threading
@@ -54,6 +62,22 @@ class _Parts(logging.Handler):
             self.parent.handle(record)
 
 
+def topology(devices) -> dict | None:
+    """``{"sha256": <hex>, "text": [str, ...]}`` of the devices' serialized topology (the
+    bytes jax's ``accelerator_config`` key part hashes; ``text`` its printable runs of 4 or
+    more characters, in order), or ``None`` where this backend cannot serialize one (jax
+    then hashes the devices themselves)."""
+    try:
+        import numpy as np
+        from jax._src.lib import xla_client
+
+        raw = xla_client.get_topology_for_devices(list(np.asarray(devices).flat)).serialize()
+    except Exception:  # noqa: BLE001 - a diagnostic: no topology, no entry
+        return None
+    text = [run.decode("ascii") for run in re.findall(rb"[ -~]{4,}", raw)]
+    return {"sha256": hashlib.sha256(raw).hexdigest(), "text": text}
+
+
 def record(path: str | Path) -> bool:
     """From now on, append every cache key jax computes in this process to ``path`` (JSON
     lines); ``False`` (and a note on stderr) where this jax has no ``cache_key.get``."""
@@ -77,6 +101,7 @@ def record(path: str | Path) -> bool:
     logger.propagate = False  # the parts go to the file, the rest up through the handler
     out = Path(path)
     lock = threading.Lock()
+    topologies: dict[tuple, dict | None] = {}  # per set of devices: it costs a serialization
 
     def get(*args, **kwargs):
         me = threading.get_ident()
@@ -85,8 +110,22 @@ def record(path: str | Path) -> bool:
             key = original(*args, **kwargs)
         finally:
             parts = handler.parts.pop(me, {})
+        entry = {"key": key, "parts": parts}
+        devices = kwargs.get("devices", args[1] if len(args) > 1 else None)
+        if devices is not None:
+            try:
+                import numpy as np
+
+                ids = tuple(int(d.id) for d in np.asarray(devices).flat)
+            except Exception:  # noqa: BLE001 - not an array of devices: leave it out
+                ids = None
+            if ids is not None:
+                if ids not in topologies:
+                    topologies[ids] = topology(devices)
+                if topologies[ids] is not None:
+                    entry["accelerator"] = topologies[ids]
         with lock, open(out, "a") as f:
-            f.write(json.dumps({"key": key, "parts": parts}) + "\n")
+            f.write(json.dumps(entry) + "\n")
         return key
 
     cache_key.get = get
@@ -141,13 +180,18 @@ def compare(a: list[dict], b: list[dict]) -> list[dict]:
                 continue
             pa, pb = xs[i]["parts"], ys[i]["parts"]
             parts = list(dict.fromkeys([*pa, *pb]))
-            rows.append(
-                {
-                    "program": label,
-                    "same": xs[i]["key"] == ys[i]["key"],
-                    "differs": [p for p in parts if pa.get(p) != pb.get(p)],
+            row = {
+                "program": label,
+                "same": xs[i]["key"] == ys[i]["key"],
+                "differs": [p for p in parts if pa.get(p) != pb.get(p)],
+            }
+            ta, tb = xs[i].get("accelerator"), ys[i].get("accelerator")
+            if "accelerator_config" in row["differs"] and ta and tb:
+                row["accelerator"] = {
+                    "only_a": [t for t in ta["text"] if t not in tb["text"]],
+                    "only_b": [t for t in tb["text"] if t not in ta["text"]],
                 }
-            )
+            rows.append(row)
     return rows
 
 
@@ -159,6 +203,19 @@ def table(rows: list[dict]) -> str:
         else:
             same = "same" if r["same"] else "differs"
             lines.append(f"| {r['program']} | {same} | {', '.join(r['differs']) or '–'} |")
+    seen = []  # each distinct topology difference once, after the table
+    for r in rows:
+        diff = r.get("accelerator")
+        if diff is None or diff in seen:
+            continue
+        seen.append(diff)
+        lines.append("")
+        lines.append(f"accelerator_config, first differing in {r['program']}:")
+        if not diff["only_a"] and not diff["only_b"]:
+            lines.append("- the topology's strings are the same: a binary field differs")
+        for side in ("a", "b"):
+            for text in diff[f"only_{side}"]:
+                lines.append(f"- only in {side.upper()}: `{text}`")
     return "\n".join(lines) + "\n"
 
 

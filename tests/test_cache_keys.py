@@ -79,6 +79,10 @@ def test_every_program_is_logged_with_its_parts_and_the_exit_status_passes(logs)
     parts = f[0]["parts"]
     for part in ("computation", "XLA flags", "compile_options", "accelerator_config"):
         assert len(parts[part]) == 64  # a SHA-256 in hex
+    # the logged topology is the very bytes the accelerator_config part hashed
+    accelerator = f[0]["accelerator"]
+    assert accelerator["sha256"] == parts["accelerator_config"]
+    assert any("linux" in t for t in accelerator["text"]), accelerator["text"]  # the host target
     # the key is the program's cache file name (jit_f-<hash>-cache)
     (cached,) = [p.name for p in (log.parent / "cc-base").iterdir() if p.name.startswith("jit_f-")]
     assert cached == f[0]["key"] + "-cache"
@@ -147,3 +151,34 @@ def test_run_refuses_a_missing_module_or_log_folder_before_running(tmp_path, cap
     assert cache_keys.main(["run", "--log", str(tmp_path), "--", "json.tool"]) == 2
     assert "not a folder itself" in capsys.readouterr().err
     assert not log.exists() and not missing.parent.exists()
+
+
+def test_compare_prints_the_topology_strings_only_one_log_has(capsys):
+    """Two logs whose keys differ in accelerator_config alone (the thirty-fifth session's
+    miss): the strings that only one topology has, once after the table; the same strings
+    with other bytes are said to be a binary field."""
+
+    def entry(name, acc_hash, text):
+        parts = {"computation": "c" * 64, "accelerator_config": acc_hash}
+        return {"key": f"{name}-{acc_hash[:4]}", "parts": parts,
+                "accelerator": {"sha256": acc_hash, "text": text}}  # fmt: skip
+
+    card = ["NVIDIA H100 80GB HBM3", "sapphirerapids"]
+    a = [entry("jit_f", "a" * 64, [*card, "1980000KHz clock"]),
+         entry("jit_g", "a" * 64, [*card, "1980000KHz clock"])]  # fmt: skip
+    b = [entry("jit_f", "b" * 64, [*card, "1755000KHz clock"]),
+         entry("jit_g", "b" * 64, [*card, "1755000KHz clock"])]  # fmt: skip
+    rows = cache_keys.compare(a, b)
+    assert [r["differs"] for r in rows] == [["accelerator_config"]] * 2
+    diff = {"only_a": ["1980000KHz clock"], "only_b": ["1755000KHz clock"]}
+    assert rows[0]["accelerator"] == diff
+    out = cache_keys.table(rows)
+    assert out.count("accelerator_config, first differing in jit_f:") == 1  # once, not per program
+    assert "- only in A: `1980000KHz clock`\n- only in B: `1755000KHz clock`" in out
+    same_text = [entry("jit_f", "b" * 64, [*card, "1980000KHz clock"])]
+    out = cache_keys.table(cache_keys.compare(a[:1], same_text))
+    assert "the topology's strings are the same: a binary field differs" in out
+    # logs from before the topology was recorded: the part is named, nothing more
+    old = [{"key": e["key"], "parts": e["parts"]} for e in b]
+    rows = cache_keys.compare(a, old)
+    assert "accelerator" not in rows[0] and "only in" not in cache_keys.table(rows)
