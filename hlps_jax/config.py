@@ -139,8 +139,10 @@ class TrainConfig:
     evaluation uses its interval's agents and key; ``wall_s`` is then the interval's end,
     not its evaluation's). The rows of a group are written when it is evaluated, and
     ``stop_when`` sees them then, so a stop comes at the group's end, up to G - 1 intervals
-    later than with G = 1. Not part of a run's identity. What it saves on a GPU is a
-    prediction until ``make bench-eval`` has run there. Tested on one device and on the
+    later than with G = 1. Not part of a run's identity. On an H100 (10 seeds, HLPS on
+    ``antmaze``, ``make bench-eval``'s GPU run) 8 snapshots cost 1.43 × one, and a
+    9-minute command at 10 × 1 024 reached 602 k env steps per seed with G = 8 against
+    401 k with G = 1 (BENCHMARKS.md). Tested on one device and on the
     2 × 2 CPU mesh (4 forced devices: G = 2's rows equal G = 1's bit for bit); the copies
     keep the agents' shardings.
     ``distributed``: start JAX's distributed runtime first (``jax.distributed.initialize``;

@@ -67,9 +67,10 @@ if [ "${LR_SCALE:-1}" != 1 ]; then
          --hlps.encoder-lr "$(lr 1e-4)")
 fi
 # EVAL_GROUP (default 1): evaluate that many intervals' agents in one batched evaluation (the
-# first interval alone); the evaluation is latency-bound, ~22 s of an 87 s interval at
-# 10 x 1 024 on an H100, so G copies should cost about what one does (a prediction until
-# experiments/gpu/run_eval.sh has measured it; TrainConfig.eval_group).
+# first interval alone); the evaluation is latency-bound, ~20 s of an 87 s interval at
+# 10 x 1 024 on an H100, and 8 copies cost 1.43 x one there (experiments/gpu/run_eval.sh,
+# BENCHMARKS.md): EVAL_GROUP=8 took a 9-minute command from 401 k to 602 k env steps per
+# seed (docs/gpu-notes.md, thirty-fifth session; TrainConfig.eval_group).
 # Rows then reach metrics.csv a group at a time, at the latest when --time-limit stops.
 # EXTRA: more trainer flags, e.g. EXTRA="--hlps.far-cap 2" (docs/methods.md, the latent's scale)
 if [ -n "${EXTRA:-}" ]; then read -ra extra <<< "$EXTRA"; args+=("${extra[@]}"); fi
