@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import inspect
 import json
 import logging
 import re
@@ -78,6 +79,16 @@ def topology(devices) -> dict | None:
     return {"sha256": hashlib.sha256(raw).hexdigest(), "text": text}
 
 
+def devices_argument(get, args: tuple, kwargs: dict):
+    """The ``devices`` argument of a call ``get(*args, **kwargs)`` by ``get``'s own signature
+    (jax 0.9's ``cache_key.get(module, devices, compile_options, backend, …)``), or ``None``
+    where it has none or the call does not bind."""
+    try:
+        return inspect.signature(get).bind(*args, **kwargs).arguments.get("devices")
+    except (TypeError, ValueError):  # no signature, or arguments it does not take
+        return None
+
+
 def record(path: str | Path) -> bool:
     """From now on, append every cache key jax computes in this process to ``path`` (JSON
     lines); ``False`` (and a note on stderr) where this jax has no ``cache_key.get``."""
@@ -102,6 +113,7 @@ def record(path: str | Path) -> bool:
     out = Path(path)
     lock = threading.Lock()
     topologies: dict[tuple, dict | None] = {}  # per set of devices: it costs a serialization
+    warned = []  # a call without devices is said once on stderr
 
     def get(*args, **kwargs):
         me = threading.get_ident()
@@ -111,12 +123,17 @@ def record(path: str | Path) -> bool:
         finally:
             parts = handler.parts.pop(me, {})
         entry = {"key": key, "parts": parts}
-        devices = kwargs.get("devices", args[1] if len(args) > 1 else None)
+        devices = devices_argument(original, args, kwargs)
+        if devices is None and not warned:
+            warned.append(True)
+            print("cache_keys: this jax's cache_key.get has no devices argument; the "
+                  "topology is not logged", file=sys.stderr)  # fmt: skip
         if devices is not None:
             try:
                 import numpy as np
 
-                ids = tuple(int(d.id) for d in np.asarray(devices).flat)
+                # CPU device 0 and CUDA device 0 share an id: the platform tells them apart
+                ids = tuple((d.platform, int(d.id)) for d in np.asarray(devices).flat)
             except Exception:  # noqa: BLE001 - not an array of devices: leave it out
                 ids = None
             if ids is not None:

@@ -829,9 +829,10 @@ def make_train(config: TrainConfig, env=None, agent=None):
                     if stop:
                         if pending:  # their evaluation was reserved in the forecast
                             evaluate_pending()
-                        # Logged after the rows it stops behind, before the checkpoint's save,
-                        # which can take seconds (10 seeds' buffers): a command killed during
-                        # it still shows why it stopped.
+                        # Logged after the rows it stops behind (their evaluation is in the
+                        # forecast) and before the checkpoint's save, which can take seconds
+                        # (10 seeds' buffers): a command killed during the save still shows
+                        # why it stopped.
                         log(
                             f"time limit {limit:g} s: stopped at env step {step * n_envs} of "
                             f"{total * n_envs} (the next interval would end at "

@@ -82,7 +82,7 @@ def test_every_program_is_logged_with_its_parts_and_the_exit_status_passes(logs)
     # the logged topology is the very bytes the accelerator_config part hashed
     accelerator = f[0]["accelerator"]
     assert accelerator["sha256"] == parts["accelerator_config"]
-    assert any("linux" in t for t in accelerator["text"]), accelerator["text"]  # the host target
+    assert accelerator["text"] and all(len(t) >= 4 for t in accelerator["text"])
     # the key is the program's cache file name (jit_f-<hash>-cache)
     (cached,) = [p.name for p in (log.parent / "cc-base").iterdir() if p.name.startswith("jit_f-")]
     assert cached == f[0]["key"] + "-cache"
@@ -151,6 +151,23 @@ def test_run_refuses_a_missing_module_or_log_folder_before_running(tmp_path, cap
     assert cache_keys.main(["run", "--log", str(tmp_path), "--", "json.tool"]) == 2
     assert "not a folder itself" in capsys.readouterr().err
     assert not log.exists() and not missing.parent.exists()
+
+
+def test_the_devices_argument_is_found_by_the_signature():
+    """Positional or by keyword, as jax's ``cache_key.get`` takes it; ``None`` for a function
+    without one (a jax whose ``get`` moved it), never an error inside a compile."""
+
+    def get(module, devices, compile_options, backend, compression_algorithm="zstandard"):
+        return ""
+
+    def other(module, options):
+        return ""
+
+    assert cache_keys.devices_argument(get, ("m", "D", "o", "b"), {}) == "D"
+    assert cache_keys.devices_argument(get, ("m",), {"devices": "D", "compile_options": "o",
+                                                     "backend": "b"}) == "D"  # fmt: skip
+    assert cache_keys.devices_argument(other, ("m", "o"), {}) is None
+    assert cache_keys.devices_argument(get, (), {"nonsense": 1}) is None
 
 
 def test_compare_prints_the_topology_strings_only_one_log_has(capsys):

@@ -139,7 +139,11 @@ def test_run_learning_fits_the_trainer_into_the_budget(fake_device):
     assert flags["--hlps.encoder-batch"] == "400"
     assert flags["--learning-starts"] == str(60 * 256)
     assert flags["--hlps.far-cap"] == "2" and flags["--eval-group"] == "4"
-    assert flags["--steps"] == str(201 * 49920)  # Table 1's 10 M, in whole intervals
+    assert flags["--steps"] == str(201 * 49920)  # Table 1's 10 M (σ 0.1), in whole intervals
+    # deterministic Push is Table 3's (5 M); a noise that is not a number is refused
+    assert run_learning(fake_device, TASK="antpush", NOISE="0")[0]["--steps"] == str(101 * 49920)
+    output, _ = run_learning(fake_device, expect_rc=2, NOISE="abc")
+    assert "NOISE=abc: allowed a number" in output
     assert flags["--agent"] == "oracle" and flags["--run"] == "antpush_oracle_gpu"
     assert (out / "command.txt").read_text().startswith("python3 -m hlps_jax.train")
     # the trainer ran under the cache-key recorder, its log under $OUT
@@ -176,8 +180,8 @@ def test_run_learning_caps_the_trainer_limit_at_540_s(fake_device):
     flags, out = run_learning(fake_device)  # BUDGET 590 by default, for timeout_s 600
     assert flags["--time-limit"] == "540" and flags["--eval-group"] == "1"
     assert flags["--num-envs"] == "256" and flags["--seeds"] == "10"
-    # the paper's 5 M for antmaze in whole intervals of round(50 000 / 256) x 256 = 49 920
-    assert flags["--steps"] == str(101 * 49920) and 101 * 49920 >= 5_000_000 > 100 * 49920
+    # Table 3's 5 M (σ 0) in whole intervals of round(50 000 / 256) x 256 = 49 920: 101 of them
+    assert flags["--steps"] == "5041920"
     assert run_learning(fake_device, STEPS="1806336")[0]["--steps"] == "1806336"  # 0x's
     assert flags["--agent"] == "hlps" and flags["--run"] == "antmaze_hlps_gpu"
     # The stand-in trainer's metrics came back under $OUT.

@@ -40,12 +40,13 @@ for name in N UPD EVAL; do  # whole numbers >= 1, before any arithmetic divides 
   [[ "${!name}" =~ ^[1-9][0-9]*$ ]] || { echo "$name=${!name}: allowed a whole number >= 1"; exit 2; }
 done
 # STEPS: env steps per seed for the whole run, over as many commands as it takes (RESUME=1
-# continues; --steps changes no program). Default: the paper's budget for the task
-# (experiments/paper.py: 5 M for Table 3's antmaze, 10 M for Table 1's other tasks) in
-# whole evaluation intervals (else the trainer also compiles its partial-interval program).
-# It was 12 intervals until the thirty-fifth session, which ended 0r′'s second command at
-# 1.2 M with 150 s of it unused.
-budget=$([ "$TASK" = antmaze ] && echo 5000000 || echo 10000000)
+# continues; --steps changes no program). Default: the paper's budget for the setting
+# (experiments/paper.py: Table 3's deterministic tasks, NOISE 0, 5 M; Table 1's
+# stochastic ones 10 M) in whole evaluation intervals (else the trainer also compiles its
+# partial-interval program). It was 12 intervals until the thirty-fifth session, which
+# ended 0r′'s second command at 1.2 M at 373 s of its trainer's 536 s limit.
+budget=$(python3 -c "print(5000000 if float('${NOISE:-0.0}') == 0 else 10000000)" 2>/dev/null)
+[ -n "$budget" ] || { echo "NOISE=${NOISE}: allowed a number >= 0 (the x, y noise sigma)"; exit 2; }
 interval=$(python3 -c "print(max(1, round($EVAL / $N)) * $N)")
 STEPS=${STEPS:-$(( (budget + interval - 1) / interval * interval ))}
 # RUNS_DIR: where the trainer writes its run (checkpoints stay there; default /tmp/runs). A
