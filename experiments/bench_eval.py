@@ -3,9 +3,9 @@
 baseline) and each G of ``--groups`` (``Programs.evaluate_group``: G copies of the agents,
 their own keys, one batched program). An evaluation steps its 2 × ``eval_episodes`` episodes
 per seed one env step at a time for the task's whole episode, so on a GPU it is
-latency-bound (≈ 22 s of an 87 s interval at 10 × 1 024 on an H100) and G snapshots should
-cost about one (a prediction until this has run there). On the 2-core CPU, at ``make
-bench-eval``'s 4 episodes a snapshot, four cost 1.9 × one (BENCHMARKS.md).
+latency-bound: on an H100 (``experiments/gpu/run_eval.sh``, 10 seeds) one snapshot takes
+19.5 s and eight cost 1.43 × one. On the 2-core CPU, at ``make bench-eval``'s 4 episodes a
+snapshot, four cost 1.9 × one (BENCHMARKS.md).
 
     python -m experiments.bench_eval                                       # CPU (make bench-eval)
     python -m experiments.bench_eval --task antmaze --seeds 10 --groups 4,8 --repeats 1 --out $OUT

@@ -127,9 +127,9 @@ class TrainConfig:
     runs so far. Part of a run's identity.
     ``eval_group``: evaluate this many intervals' policies in one batched evaluation program
     (default 1: each interval's right after it). An evaluation's 2 × ``eval_episodes``
-    episodes per seed step one env step at a time, so on a GPU it is latency-bound (≈ 22 s of
-    an 87 s interval at 10 × 1 024 on an H100) and G snapshots should cost about what one
-    does (on the 2-core CPU four cost 1.9 × one: BENCHMARKS.md, "Grouped evaluation").
+    episodes per seed step one env step at a time, so on a GPU it is latency-bound (≈ 20 s of
+    an 87 s interval at 10 × 1 024 on an H100) and G snapshots cost little more than one
+    (on the 2-core CPU four cost 1.9 × one: BENCHMARKS.md, "Grouped evaluation").
     With G > 1 each interval ends with a copy of the agents; the first interval is
     evaluated alone (it measures the cost for ``time_limit``'s forecast; the G program runs
     it padded with copies of itself, as it does a group cut short), later ones in
@@ -140,7 +140,7 @@ class TrainConfig:
     not its evaluation's). The rows of a group are written when it is evaluated, and
     ``stop_when`` sees them then, so a stop comes at the group's end, up to G - 1 intervals
     later than with G = 1. Not part of a run's identity. On an H100 (10 seeds, HLPS on
-    ``antmaze``, ``make bench-eval``'s GPU run) 8 snapshots cost 1.43 × one, and a
+    ``antmaze``, ``experiments/gpu/run_eval.sh``) 8 snapshots cost 1.43 × one, and a
     9-minute command at 10 × 1 024 reached 602 k env steps per seed with G = 8 against
     401 k with G = 1 (BENCHMARKS.md). Tested on one device and on the
     2 × 2 CPU mesh (4 forced devices: G = 2's rows equal G = 1's bit for bit); the copies
