@@ -790,6 +790,7 @@ def make_train(config: TrainConfig, env=None, agent=None):
                 results = [
                     jax.tree.map(lambda x, g=g: x[g], (evals, traces)) for g in range(len(pending))
                 ]
+            call_s = time.perf_counter() - t_eval
             for (env_steps, _, sums, sps, wall), (evals, traces) in zip(
                 pending, results, strict=True
             ):
@@ -812,6 +813,12 @@ def make_train(config: TrainConfig, env=None, agent=None):
                     )
                 if stop_when is not None and env_steps < total * n_envs and stop_when(rows):
                     stop_requested = True
+            if group > 1:  # what a group costs, measured in the run (G = 1 logs no line)
+                log(
+                    f"evaluated {len(pending)} of {group} intervals (env steps "
+                    f"{pending[0][0]}-{pending[-1][0]}) in one call: {call_s:.1f} s, rows and "
+                    f"latents written in {time.perf_counter() - t_eval - call_s:.1f} s"
+                )
             pending.clear()
             return time.perf_counter() - t_eval
 

@@ -6,6 +6,7 @@ import csv
 import json
 import logging
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -277,6 +278,14 @@ def test_eval_group_evaluates_each_interval_as_alone_in_fewer_calls(point_run, m
     stop_line = [i for i, line in enumerate(logs) if "stopped at env step 6000 of 8000" in line]
     row_lines = [i for i, line in enumerate(logs) if line.split()[:3] == ["env", "steps", "6000"]]
     assert len(stop_line) == 1 and len(row_lines) == 1 and row_lines[0] < stop_line[0], logs
+    # each call's cost is logged, measured in the run: the first interval alone, then 2 of 3
+    evaluated = [line for line in logs if line.startswith("evaluated ")]
+    assert [line.split(" in one call")[0] for line in evaluated] == [
+        "evaluated 1 of 3 intervals (env steps 2000-2000)",
+        "evaluated 2 of 3 intervals (env steps 4000-6000)",
+    ], evaluated
+    assert all(re.search(r"call: \d+\.\d s, rows and latents written in \d+\.\d s$", line)
+               for line in evaluated), evaluated  # fmt: skip
 
     # stop_when sees a group's rows when the group is evaluated: accepting the 4000 rows
     # (which wait for 6000's) stops the run at the group's end, 6000, with G = 1's rows.
