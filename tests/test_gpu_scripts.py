@@ -2,8 +2,9 @@
 ``run_learning.sh`` hands the trainer the flags its header promises (a ``--time-limit`` that
 fits the command's ``BUDGET``, the batch sizes from ``N`` and ``UPD``, ``AGENT``, ``EXTRA``),
 refuses a ``BUDGET`` without room, starts from a clean run directory (``RESUME=1`` keeps it),
-brings ``metrics.csv`` back under ``$OUT``, also while the trainer still runs, and returns only
-the compilation-cache files the command added. ``python3`` and ``nvidia-smi`` are stand-ins
+brings ``metrics.csv`` back under ``$OUT``, also while the trainer still runs, returns only
+the compilation-cache files the command added, and keeps a warm machine's cache for its next
+command. ``python3`` and ``nvidia-smi`` are stand-ins
 that record what they are asked; only ``python3 -c 'print(…)'`` (the scripts' arithmetic) runs
 for real.
 
@@ -95,6 +96,7 @@ def run_learning(fake_device, expect_rc=0, **env_vars):
         "OUT": str(out),
         "FAKE_TRAIN_ARGS": str(args_file),
         "RUNS_DIR": str(tmp_path / "runs"),
+        "MACHINE_CACHE": str(tmp_path / "machine-cache"),
         **env_vars,
     }
     # Its own process group, killed at the end: nothing the script starts outlives the test.
@@ -273,6 +275,32 @@ def test_run_learning_brings_back_only_the_cache_files_it_added(fake_device):
             with tarfile.open(out / "jaxcache.tgz") as tar:
                 assert sorted(m.name for m in tar.getmembers() if m.isfile()) == expected
     assert (root / ".jaxcache" / "jit__interval-old-cache").read_text() == "old"
+
+
+def test_run_learning_keeps_the_machines_cache_for_a_later_command(fake_device):
+    """A later command on the same warm machine finds what an earlier one compiled even when
+    its carried .jaxcache lacks it (a caller who did not unpack jaxcache.tgz), keeps a carried
+    file over the machine's copy, and brings back only what neither had."""
+    root, _, tmp_path = fake_device
+    cache = root / ".jaxcache"
+    flags, out = run_learning(fake_device, FAKE_CACHE_FILE="jit__interval-a-cache")
+    assert (tmp_path / "machine-cache" / "jit__interval-a-cache").read_text() == "new\n"
+    assert "files kept on this machine" not in flags["_output"]  # nothing there yet
+    shutil.rmtree(cache)  # the next call's carried tree, without the unpacked archive
+    cache.mkdir()
+    (cache / "jit__init-b-cache").write_text("carried")
+    shutil.rmtree(out)
+    flags, out = run_learning(fake_device, FAKE_CACHE_FILE="jit__interval-a-cache")
+    said = "compilation cache: 1 files kept on this machine by earlier commands added"
+    assert said in flags["_output"]
+    assert (cache / "jit__interval-a-cache").read_text() == "new\n"
+    assert not (out / "jaxcache.tgz").exists()  # found on the machine: nothing new to return
+    (tmp_path / "machine-cache" / "jit__init-b-cache").write_text("machine")
+    shutil.rmtree(out)
+    run_learning(fake_device, FAKE_CACHE_FILE="jit__eval-c-cache")
+    assert (cache / "jit__init-b-cache").read_text() == "carried"
+    with tarfile.open(out / "jaxcache.tgz") as tar:
+        assert [m.name for m in tar.getmembers() if m.isfile()] == ["./jit__eval-c-cache"]
 
 
 def test_run_learning_brings_back_the_whole_latents_or_past_the_cap_its_own(fake_device):

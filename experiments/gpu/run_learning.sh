@@ -98,6 +98,20 @@ fi
 if [ -n "${EXTRA:-}" ]; then read -ra extra <<< "$EXTRA"; args+=("${extra[@]}"); fi
 echo "python3 -m hlps_jax.train ${args[*]}" | tee "$OUT/command.txt"
 echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
+# MACHINE_CACHE (default /tmp/hlps-jaxcache, outside the working tree): every command leaves
+# its cache there, and a later command on the same warm machine takes from it the files its
+# carried .jaxcache lacks. A carried .jaxcache replaces the machine's, so a resume whose caller
+# had not unpacked the earlier command's jaxcache.tgz compiled cold (thirty-seventh session:
+# 90.5 s where the next resume, unpacked, took 36.3 s). Files already carried are kept as is.
+machine_cache=${MACHINE_CACHE:-/tmp/hlps-jaxcache}
+if [ -d "$machine_cache" ]; then
+  mkdir -p .jaxcache; kept=$(mktemp)
+  ( cd .jaxcache && find . -type f | sort ) > "$kept"
+  ( cd "$machine_cache" && tar -cf - . ) | ( cd .jaxcache && tar -xf - --skip-old-files )
+  echo "compilation cache: $( (cd .jaxcache && find . -type f | sort | comm -13 "$kept" -) |
+    wc -l) files kept on this machine by earlier commands added"
+  rm -f "$kept"
+fi
 carried=$(mktemp)  # the cache's files as carried in: only the ones the trainer adds go back
 ( cd .jaxcache 2>/dev/null && find . -type f | sort ) > "$carried"
 before=$(mktemp)  # its mtime: latent snapshots written or rewritten after it are this command's
@@ -147,7 +161,8 @@ if [ "$(stat -c %s "$OUT/latents.tgz" 2>/dev/null || echo 0)" -gt "$LATENTS_MAX"
   rm -f "$new"
 fi
 rm -f "$before"
-# The programs this command compiled, for the next command: unpack jaxcache.tgz into .jaxcache
+# The programs this command compiled, for a later machine start (a warm machine keeps them in
+# MACHINE_CACHE too): unpack jaxcache.tgz into .jaxcache
 # here (it adds to what was carried) and carry [".whl", ".jaxcache"] (the working tree travels
 # up to 64 MiB; .whl takes 37). Only the new files go back: the whole cache grew past the 16 MB
 # a file may have (2026-12-24, twenty-seventh session), and then nothing came back.
@@ -159,4 +174,6 @@ if [ -s "$added" ]; then
     { rm -f "$OUT/jaxcache.tgz"; echo "jaxcache.tgz: over 16 MB, not brought back"; }
 fi
 echo "compilation cache: $(wc -l < "$added") files added"; rm -f "$carried" "$added"
+mkdir -p "$machine_cache" && [ -d .jaxcache ] &&
+  ( cd .jaxcache && tar -cf - . ) | ( cd "$machine_cache" && tar -xf - --skip-old-files )
 ls -la "$OUT"
