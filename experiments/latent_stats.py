@@ -34,7 +34,13 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   seeds). ``first_walk_fixed`` and ``first_walk_random`` are the same median over the
   fixed-goal and the random-goal episodes alone. In a maze they can part: on the U-maze
   (0r) the fixed goal (0, 8) lies behind the wall of the start corridor, and at 301 k its
-  first segment walked 1.8 where the random goals' walked 2.3 (means over seeds).
+  first segment walked 1.8 where the random goals' walked 2.3 (means over seeds);
+- with movable blocks (Push, Fall: the trainer saves ``block_xy`` ``[T, 2E, B, 2]``),
+  ``block_dx_fixed`` and ``block_dy_fixed``: the medians over the fixed-goal episodes of
+  how far the first block ended from where it stood after the first step, ``|Δx|`` and the
+  signed ``Δy``. On Push (block at (0, 4), goal at (0, 8), cells of 4) the solution pushes
+  it aside (``|Δx|`` ≈ 4); pushed +y (``Δy`` up to 4) it fills the goal's cell, the task's
+  deceptive optimum: the ant then stands ≈ 1.5–2 from the goal, with no way past.
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -148,6 +154,17 @@ def stats(
         row["first_walk"] = float(np.median(first))
         row["first_walk_fixed"] = float(np.median(first[:e]))
         row["first_walk_random"] = float(np.median(first[e:]))
+    if "block_xy" in arrays:
+        blocks = arrays["block_xy"]
+        if blocks.ndim != 4 or blocks.shape[:2] != xy.shape[:2] or blocks.shape[-1] != 2:
+            raise ValueError(
+                f"block_xy must be [T, 2E, B, 2] with xy's T, 2E = {xy.shape[:2]}; "
+                f"got {blocks.shape}"
+            )
+        if blocks.shape[2]:
+            shift = blocks[-1, :e, 0] - blocks[0, :e, 0]  # [E, 2]: the first block
+            row["block_dx_fixed"] = float(np.median(np.abs(shift[:, 0])))
+            row["block_dy_fixed"] = float(np.median(shift[:, 1]))
     if goal is not None:
         row["closest_goal"] = float(np.linalg.norm(xy[:, :e] - goal, axis=-1).min())
     return row

@@ -515,6 +515,7 @@ class Programs:
     # --- evaluation -----------------------------------------------------------------------
     def _evaluate(self, agents, key: jax.Array):
         env, agent, episodes = self.env, self.agent, self.config.eval_episodes
+        blocks = has_blocks(env)
 
         def one_seed(agent_state, key):
             k_fixed, k_random, k_act = jax.random.split(key, 3)
@@ -535,6 +536,8 @@ class Programs:
                 trace = agent.trace(agent_carry, item)
                 if trace:
                     trace["xy"] = robot_xy(next_state)
+                    if blocks:  # Push, Fall: where the agent put the block [2E, B, 2]
+                        trace["block_xy"] = jax.vmap(env.block_xy)(next_state.pipeline_state.qpos)
                 return (next_state, agent_carry, ret + next_state.reward, reached), trace
 
             agent_carry = agent.init_carry(agent_state, state)
@@ -604,6 +607,13 @@ def gather(tree):
     from jax.experimental import multihost_utils
 
     return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def has_blocks(env) -> bool:
+    """Whether ``env`` is a maze with movable blocks (Push, Fall), whose centres
+    ``env.block_xy(qpos)`` ``[B, 2]`` the evaluation traces record."""
+    maze = getattr(env, "maze", None)
+    return bool(getattr(maze, "blocks", None)) and hasattr(env, "block_xy")
 
 
 def robot_xy(state) -> jax.Array:
@@ -981,7 +991,8 @@ def log_columns(agent) -> tuple[str, ...]:
 
 def _save_latents(directory: Path, env_steps: int, config: TrainConfig, traces: dict) -> None:
     """One ``.npz`` per seed and evaluation: the agent's per-step traces ``[T, 2E, ...]``
-    (HLPS: ``z``, ``subgoal``, ``xy``; episodes ``[:E]`` on the eval goal, ``[E:]`` random)."""
+    (HLPS: ``z``, ``subgoal``, ``xy``, and ``block_xy`` ``[T, 2E, B, 2]`` in a maze with
+    movable blocks; episodes ``[:E]`` on the eval goal, ``[E:]`` random)."""
     directory.mkdir(parents=True, exist_ok=True)
     for s in range(config.seeds):
         path = directory / f"step{env_steps:09d}_seed{config.seed + s}.npz"

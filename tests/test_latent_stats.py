@@ -37,6 +37,24 @@ def test_stats_of_a_known_walk_and_an_affine_latent():
     assert row["z_span_1"] == pytest.approx(30.0)
 
 
+def test_block_shifts_tell_a_block_pushed_aside_from_one_pushed_into_the_goal():
+    """Push's two outcomes on the fixed goal: the block pushed aside (|Δx| 4) or up into the
+    goal's cell (Δy 4); medians over the fixed-goal episodes only, the first block only."""
+    arrays = synthetic()
+    blocks = np.zeros((T, 2 * E, 2, 2))
+    blocks[:, :, 0] = [0.0, 4.0]  # the first block at its home (0, 4)
+    blocks[-1, 0, 0] = [-4.0, 4.0]  # fixed episode 0: aside (x − 4)
+    blocks[-1, 1, 0] = [0.0, 7.0]  # fixed episode 1: up (y + 3)
+    blocks[-1, 2:, 0] = [9.0, 9.0]  # random episodes: ignored
+    blocks[-1, :, 1] = [50.0, 50.0]  # a second block: ignored
+    row = latent_stats.stats({**arrays, "block_xy": blocks}, goal=None)
+    assert row["block_dx_fixed"] == pytest.approx(2.0)  # median of 4 and 0
+    assert row["block_dy_fixed"] == pytest.approx(1.5)  # median of 0 and 3
+    assert "block_dx_fixed" not in latent_stats.stats(arrays, goal=None)  # no blocks saved
+    with pytest.raises(ValueError, match=r"block_xy must be \[T, 2E, B, 2\]"):
+        latent_stats.stats({**arrays, "block_xy": blocks[:, :1]}, goal=None)
+
+
 def test_a_collapsed_latent_has_no_fit():
     row = latent_stats.stats(synthetic(collapsed=True), goal=None)
     assert row["z_span_0"] == 0.0 and row["r2_x"] == 0.0

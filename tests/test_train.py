@@ -511,7 +511,15 @@ def test_make_train_end_to_end_runs_hlps_on_ant_push(tmp_path):
             assert np.isfinite(float(r[key])), (key, r)
         assert 0.0 <= float(r["success_eval_goal"]) <= 1.0
     assert checkpoint.Checkpointer(tmp_path / "e2e" / "checkpoints").all_steps() == [8]
-    assert len(list((tmp_path / "e2e" / "latents").glob("*.npz"))) == 2
+    snapshots = sorted((tmp_path / "e2e" / "latents").glob("*.npz"))
+    assert len(snapshots) == 2
+    with np.load(snapshots[0]) as saved_latents:  # Push's block: where the episodes put it
+        blocks = saved_latents["block_xy"]
+        assert blocks.shape == (6, 2, 1, 2)  # [T, 2E, B, 2]: 6 steps, 1 + 1 episodes, 1 block
+        # it starts at its cell (0, 4) and, 6 steps in, has not been reached
+        np.testing.assert_allclose(
+            blocks[:, :, 0], np.broadcast_to([0.0, 4.0], (6, 2, 2)), atol=1e-3
+        )
 
 
 def test_flat_td3_learns_the_point_task_through_the_same_loop():
