@@ -40,7 +40,7 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   how far the first block ended from where it stood after the first step, ``|Δx|`` and the
   signed ``Δy``. On Push (block at (0, 4), goal at (0, 8), cells of 4) the solution pushes
   it aside (``|Δx|`` ≈ 4); pushed +y (``Δy`` up to 4) it fills the goal's cell, the task's
-  deceptive optimum: the ant then stands ≈ 1.5–2 from the goal, with no way past.
+  deceptive optimum: the torso then stays ≥ 2.25 from the goal, with no way past.
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -228,14 +228,18 @@ def main(argv=None) -> int:
     if not rows:
         print(f"error: no step*_seed*.npz in {args.source}", file=sys.stderr)
         return 2
-    keys = list(rows[0])
+    keys = list(dict.fromkeys(k for row in rows for k in row))  # e.g. block_* in some rows
     print("  ".join(f"{k:>12}" for k in keys))
     for row in rows:
-        print(
-            "  ".join(
-                f"{row[k]:>12}" if isinstance(row[k], int) else f"{row[k]:>12.2f}" for k in keys
-            )
+        cells = (
+            f"{'–':>12}"
+            if k not in row
+            else f"{row[k]:>12}"
+            if isinstance(row[k], int)
+            else f"{row[k]:>12.2f}"
+            for k in keys
         )
+        print("  ".join(cells))
     try:
         if args.out is not None:
             args.out.parent.mkdir(parents=True, exist_ok=True)

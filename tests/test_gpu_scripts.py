@@ -301,6 +301,11 @@ def test_run_learning_keeps_the_machines_cache_for_a_later_command(fake_device):
     assert (cache / "jit__init-b-cache").read_text() == "carried"
     with tarfile.open(out / "jaxcache.tgz") as tar:
         assert [m.name for m in tar.getmembers() if m.isfile()] == ["./jit__eval-c-cache"]
+    (cache / "jit__interval-a-cache").unlink()  # MACHINE_CACHE=none: the carried cache only
+    shutil.rmtree(out)
+    flags, out = run_learning(fake_device, MACHINE_CACHE="none")
+    assert "files kept on this machine" not in flags["_output"]
+    assert not (cache / "jit__interval-a-cache").exists() and not (root / "none").exists()
 
 
 def test_run_learning_brings_back_the_whole_latents_or_past_the_cap_its_own(fake_device):

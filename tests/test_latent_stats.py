@@ -55,6 +55,20 @@ def test_block_shifts_tell_a_block_pushed_aside_from_one_pushed_into_the_goal():
         latent_stats.stats({**arrays, "block_xy": blocks[:, :1]}, goal=None)
 
 
+def test_the_printed_table_has_every_rows_columns(tmp_path, capsys):
+    """Snapshots without block_xy (an older command) before ones with it: the block columns
+    are printed, with a dash where a row has none."""
+    d = tmp_path / "latents"
+    d.mkdir()
+    np.savez(d / "step000000100_seed0.npz", **synthetic())
+    blocks = np.zeros((T, 2 * E, 1, 2))
+    np.savez(d / "step000000200_seed0.npz", **synthetic(), block_xy=blocks)
+    assert latent_stats.main([str(d), "--k", "3"]) == 0
+    header, first, second = capsys.readouterr().out.splitlines()[:3]
+    assert "block_dx_fixed" in header and "block_dy_fixed" in header
+    assert first.split()[-2:] == ["–", "–"] and second.split()[-2:] == ["0.00", "0.00"]
+
+
 def test_a_collapsed_latent_has_no_fit():
     row = latent_stats.stats(synthetic(collapsed=True), goal=None)
     assert row["z_span_0"] == 0.0 and row["r2_x"] == 0.0

@@ -103,8 +103,9 @@ echo "compilation cache: $(ls .jaxcache 2>/dev/null | wc -l) entries carried in"
 # carried .jaxcache lacks. A carried .jaxcache replaces the machine's, so a resume whose caller
 # had not unpacked the earlier command's jaxcache.tgz compiled cold (thirty-seventh session:
 # 90.5 s where the next resume, unpacked, took 36.3 s). Files already carried are kept as is.
+# MACHINE_CACHE=none turns it off (a command that must compile cold on a warm machine).
 machine_cache=${MACHINE_CACHE:-/tmp/hlps-jaxcache}
-if [ -d "$machine_cache" ]; then
+if [ "$machine_cache" != none ] && [ -d "$machine_cache" ]; then
   mkdir -p .jaxcache; kept=$(mktemp)
   ( cd .jaxcache && find . -type f | sort ) > "$kept"
   ( cd "$machine_cache" && tar -cf - . ) | ( cd .jaxcache && tar -xf - --skip-old-files )
@@ -174,6 +175,6 @@ if [ -s "$added" ]; then
     { rm -f "$OUT/jaxcache.tgz"; echo "jaxcache.tgz: over 16 MB, not brought back"; }
 fi
 echo "compilation cache: $(wc -l < "$added") files added"; rm -f "$carried" "$added"
-mkdir -p "$machine_cache" && [ -d .jaxcache ] &&
+[ "$machine_cache" != none ] && mkdir -p "$machine_cache" && [ -d .jaxcache ] &&
   ( cd .jaxcache && tar -cf - . ) | ( cd "$machine_cache" && tar -xf - --skip-old-files )
 ls -la "$OUT"
