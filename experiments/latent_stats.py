@@ -14,6 +14,13 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
 - ``r2_x`` / ``r2_y``: R² of a linear fit of each latent axis on (x, y), 1 = the latent is
   an affine map of the position (no collapse);
 - ``subgoal_gap``: the median ‖z − g‖ between the latent and the subgoal in force;
+- ``subgoal_xy_ahead``: the same gap in x, y units: each subgoal mapped to x, y through the
+  least-squares affine map from z to x, y on the same episodes, then the median ‖xy(g) − xy‖;
+  with ``--goal``, ``subgoal_xy_goal``: the median ‖xy(g) − goal‖ over the fixed-goal
+  episodes (where the high level asks the ant to go, against where it should). Meaningful
+  where ``r2_x`` and ``r2_y`` are near 1; a subgoal beyond the visited region is an
+  extrapolation. (On Push at 1.6 M the subgoals in force while the ant stood in the goal's
+  corridor lay at y 8.9–12.3, at or beyond the goal: thirty-seventh session.)
 - per segment of ``--k`` steps (50, the paper's k) after the first (step ``t`` of the arrays
   is the state after env step t, so segment j ≥ 1 starts from index jk − 1, where its
   subgoal was set, and ends at jk + k − 1; the first starts from the reset, which is not
@@ -139,6 +146,8 @@ def stats(
         "r2_y": float(r2[1]),
         "subgoal_gap": float(np.median(np.linalg.norm(z - g, axis=-1))),
     }
+    g_xy = subgoals_in_xy(z, g, xy)
+    row["subgoal_xy_ahead"] = float(np.median(np.linalg.norm(g_xy - xy, axis=-1)))
     if k is not None:
         ends = np.arange(2 * k - 1, z.shape[0], k)  # jk + k - 1 for whole segments j >= 1
         if not len(ends):
@@ -167,7 +176,18 @@ def stats(
             row["block_dy_fixed"] = float(np.median(shift[:, 1]))
     if goal is not None:
         row["closest_goal"] = float(np.linalg.norm(xy[:, :e] - goal, axis=-1).min())
+        row["subgoal_xy_goal"] = float(np.median(np.linalg.norm(g_xy[:, :e] - goal, axis=-1)))
     return row
+
+
+def subgoals_in_xy(z: np.ndarray, g: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Subgoals ``g [..., d]`` in x, y ``[..., 2]``: the least-squares affine map from the
+    latents ``z [..., d]`` to the positions ``xy [..., 2]`` of the same states, applied to g."""
+    flat_z = np.asarray(z, np.float64).reshape(-1, z.shape[-1])
+    design = np.c_[flat_z, np.ones(len(flat_z))]
+    coef, *_ = np.linalg.lstsq(design, np.asarray(xy, np.float64).reshape(-1, 2), rcond=None)
+    flat_g = np.asarray(g, np.float64).reshape(-1, g.shape[-1])
+    return (np.c_[flat_g, np.ones(len(flat_g))] @ coef).reshape(*g.shape[:-1], 2)
 
 
 def episode_rows(loaded, name: str) -> list[dict]:

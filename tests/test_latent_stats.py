@@ -31,6 +31,12 @@ def test_stats_of_a_known_walk_and_an_affine_latent():
     assert row["walk_random"] == pytest.approx(10.0)
     assert row["r2_x"] == pytest.approx(1.0) and row["r2_y"] == pytest.approx(1.0)
     assert row["subgoal_gap"] == pytest.approx(5.0)
+    # z = xy A + c, g = z + (3, 4): in x, y every subgoal lies (3, 4) A⁻¹ from the torso
+    ahead = np.array([3.0, 4.0]) @ np.linalg.inv(np.array([[2.0, 0.0], [1.0, -3.0]]))
+    assert row["subgoal_xy_ahead"] == pytest.approx(np.linalg.norm(ahead))
+    fixed_xy = synthetic()["xy"][:, :E] + ahead  # the fixed-goal episodes' subgoals in x, y
+    expected = np.median(np.linalg.norm(fixed_xy - [3.0, 0.0], axis=-1))
+    assert row["subgoal_xy_goal"] == pytest.approx(expected)
     assert row["closest_goal"] == pytest.approx(0.5)  # episode 0 ends at (2.5, 0)
     # z0 = 2x + y + 0.5 runs from 0.5 to 10.5, z1 = 1 - 3y from -29 to 1
     assert row["z_span_0"] == pytest.approx(10.0)
