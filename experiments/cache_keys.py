@@ -27,8 +27,10 @@ core count and number, the platform version and the CUDA driver's and cuDNN's ve
 instead of the host's topology fingerprint (:func:`use_portable_gpu_key`): two H100 hosts
 with the same ``nvidia-smi`` line (card, memory, driver) had different fingerprints (the
 thirty-fifth session's miss), so a cache carried from one missed on the other. It no longer
-covers the cards' clocks and the host CPU's target (:func:`portable_text`). Opt-in, not
-yet measured on a GPU: ``run_learning.sh``'s ``PORTABLE_CACHE=1``.
+covers the cards' clocks and the host CPU's target (:func:`portable_text`). Opt-in
+(``run_learning.sh``'s ``PORTABLE_CACHE=1``), measured on one H100 host only: a resumed
+command there loaded every program in 36.3 s, as the standard keys' cached resumes do, and
+trained at the usual rate (thirty-seventh session); a hit across hosts is not yet measured.
 
 It reads jax's private ``jax._src.cache_key`` (its ``get`` and its debug lines). Where a jax
 version lacks them, ``run`` says so on stderr and runs the module unrecorded: a diagnostic
@@ -145,7 +147,8 @@ def portable_text(devices) -> str | None:
     sessions), so a cache carried from one missed on the other. What the portable key no
     longer covers: the cards' clocks and exact memory size and the host CPU's LLVM target,
     which are in the topology; a program compiled for one host may be tuned for its
-    clocks, and XLA's autotuning results travel with the cache. Not yet measured on a GPU."""
+    clocks, and XLA's autotuning results travel with the cache. Measured on one H100 host
+    (it hit there); across hosts not yet."""
     import numpy as np
 
     devs = list(np.asarray(devices).flat)
@@ -173,7 +176,7 @@ def portable_text(devices) -> str | None:
 def use_portable_gpu_key() -> bool:
     """From now on, key GPU programs in XLA's persistent cache by :func:`portable_text`
     instead of the topology's fingerprint, so that a ``.jaxcache`` carried to another host of
-    the same card type can hit (unmeasured on a GPU); every other part of the key (the
+    the same card type can hit (measured on one host only); every other part of the key (the
     computation, compile options, XLA flags, jax and backend versions) and every CPU
     program's key stay jax's own.
     ``False`` (and a note on stderr) where this jax has no ``_hash_accelerator_config``."""
