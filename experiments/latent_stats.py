@@ -98,13 +98,25 @@ def load(source: Path) -> list[tuple[int, int, dict[str, np.ndarray]]]:
     return sorted(out, key=lambda r: (r[0], r[1]))
 
 
+def affine_fit(source: np.ndarray, target: np.ndarray):
+    """The least-squares affine map from ``source [..., p]`` to ``target [..., q]``, fitted in
+    float64 over the flattened points: a function ``x [..., p] → [..., q]``."""
+
+    def with_ones(x):
+        flat = np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+        return np.c_[flat, np.ones(len(flat))]
+
+    flat_target = np.asarray(target, np.float64).reshape(-1, target.shape[-1])
+    coef, *_ = np.linalg.lstsq(with_ones(source), flat_target, rcond=None)
+    return lambda x: (with_ones(x) @ coef).reshape(*x.shape[:-1], coef.shape[1])
+
+
 def r2_on_xy(z: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """R² ``[d]`` of a linear fit of each latent axis of ``z [..., d]`` on ``xy [..., 2]``
     (1: that axis is an affine map of the position; a constant axis, a collapse, gets 0)."""
     flat_z = np.asarray(z, np.float64).reshape(-1, z.shape[-1])
-    design = np.c_[np.asarray(xy, np.float64).reshape(-1, 2), np.ones(len(flat_z))]
-    coef, *_ = np.linalg.lstsq(design, flat_z, rcond=None)
-    resid = ((flat_z - design @ coef) ** 2).sum(0)
+    fit = affine_fit(xy, z)(xy).reshape(flat_z.shape)
+    resid = ((flat_z - fit) ** 2).sum(0)
     total = ((flat_z - flat_z.mean(0)) ** 2).sum(0)
     return np.where(total > 1e-12, 1.0 - resid / np.maximum(total, 1e-12), 0.0)
 
@@ -183,11 +195,7 @@ def stats(
 def subgoals_in_xy(z: np.ndarray, g: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Subgoals ``g [..., d]`` in x, y ``[..., 2]``: the least-squares affine map from the
     latents ``z [..., d]`` to the positions ``xy [..., 2]`` of the same states, applied to g."""
-    flat_z = np.asarray(z, np.float64).reshape(-1, z.shape[-1])
-    design = np.c_[flat_z, np.ones(len(flat_z))]
-    coef, *_ = np.linalg.lstsq(design, np.asarray(xy, np.float64).reshape(-1, 2), rcond=None)
-    flat_g = np.asarray(g, np.float64).reshape(-1, g.shape[-1])
-    return (np.c_[flat_g, np.ones(len(flat_g))] @ coef).reshape(*g.shape[:-1], 2)
+    return affine_fit(z, xy)(g)
 
 
 def episode_rows(loaded, name: str) -> list[dict]:

@@ -290,11 +290,12 @@ def test_run_learning_keeps_the_machines_cache_for_a_later_command(fake_device):
     cache.mkdir()
     (cache / "jit__init-b-cache").write_text("carried")
     shutil.rmtree(out)
-    flags, out = run_learning(fake_device, FAKE_CACHE_FILE="jit__interval-a-cache")
+    flags, out = run_learning(fake_device, FAKE_CACHE_FILE="jit__other-d-cache")
     said = "compilation cache: 1 files kept on this machine by earlier commands added"
     assert said in flags["_output"]
-    assert (cache / "jit__interval-a-cache").read_text() == "new\n"
-    assert not (out / "jaxcache.tgz").exists()  # found on the machine: nothing new to return
+    assert (cache / "jit__interval-a-cache").read_text() == "new\n"  # restored, not rewritten
+    with tarfile.open(out / "jaxcache.tgz") as tar:  # only what this command compiled
+        assert [m.name for m in tar.getmembers() if m.isfile()] == ["./jit__other-d-cache"]
     (tmp_path / "machine-cache" / "jit__init-b-cache").write_text("machine")
     shutil.rmtree(out)
     run_learning(fake_device, FAKE_CACHE_FILE="jit__eval-c-cache")
