@@ -30,6 +30,10 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   (how far the ant moved), and ``segment_progress``, the median of how much closer to g the
   segment ended (asked minus ‖g − z_end‖; ≤ 0: no progress). Subgoals out of reach show as
   ``subgoal_asked`` ≫ ``segment_travel``;
+- with ``--goal``, the same over the fixed-goal segments that start within ``--near`` (3,
+  twice the success radius) of the goal, where a policy that stalls short of it stands:
+  ``segments_near_goal`` (how many), ``asked_near_goal`` and ``progress_near_goal`` (absent
+  where there are none);
 - ``first_walk``: the median over episodes of ‖xy[k − 1] − xy[0]‖, how far the torso moved in
   the first segment (from the first saved state), the one segment of every episode that
   starts far from the goal. ``segment_walk`` pools every later segment, and once the ant has
@@ -75,6 +79,7 @@ from experiments.paper import Run
 from experiments.paper import episode_rows as rows_of
 
 NAME = re.compile(r"step(\d+)_seed(\d+)\.npz$")
+NEAR_GOAL = 3.0  # the *_near_goal rows' radius: twice the Ant tasks' success radius 1.5
 
 
 def load(source: Path) -> list[tuple[int, int, dict[str, np.ndarray]]]:
@@ -130,11 +135,14 @@ class EpisodesTooShort(ValueError):
 
 
 def stats(
-    arrays: dict[str, np.ndarray], goal: np.ndarray | None, k: int | None = None
+    arrays: dict[str, np.ndarray],
+    goal: np.ndarray | None,
+    k: int | None = None,
+    near: float = NEAR_GOAL,
 ) -> dict[str, float]:
     """Diagnostics of one evaluation: ``z``, ``subgoal``, ``xy`` are ``[T, 2E, 2]``; ``k``
     the segment length for the per-segment rows (T ≥ 2k: one whole segment after the first;
-    None: no segment rows)."""
+    None: no segment rows); ``near`` the radius around ``goal`` of the ``*_near_goal`` rows."""
     z, g, xy = arrays["z"], arrays["subgoal"], arrays["xy"]
     if z.ndim != 3 or z.shape[-1] != 2 or g.shape != z.shape or xy.shape != z.shape:
         raise ValueError(
@@ -175,6 +183,13 @@ def stats(
         row["first_walk"] = float(np.median(first))
         row["first_walk_fixed"] = float(np.median(first[:e]))
         row["first_walk_random"] = float(np.median(first[e:]))
+        if goal is not None:  # the fixed-goal segments that start near the goal
+            progress = asked - np.linalg.norm(g0 - z1, axis=-1)  # [S, 2E]
+            near_goal = np.linalg.norm(xy[starts, :e] - goal, axis=-1) <= near  # [S, E]
+            row["segments_near_goal"] = int(near_goal.sum())
+            if near_goal.any():
+                row["asked_near_goal"] = float(np.median(asked[:, :e][near_goal]))
+                row["progress_near_goal"] = float(np.median(progress[:, :e][near_goal]))
     if "block_xy" in arrays:
         blocks = arrays["block_xy"]
         if blocks.ndim != 4 or blocks.shape[:2] != xy.shape[:2] or blocks.shape[-1] != 2:
@@ -215,6 +230,9 @@ def main(argv=None) -> int:
     parser.add_argument("--goal", default=None, help="the fixed eval goal x,y, e.g. 0,8")
     parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
     parser.add_argument("--k", type=int, default=50, help="segment length (the paper's k)")
+    parser.add_argument(
+        "--near", type=float, default=NEAR_GOAL, help="radius of the *_near_goal rows"
+    )
     parser.add_argument("--plot", type=Path, default=None, help="write the latent figure here")
     parser.add_argument("--name", default=None, help="the figure's run name (default: source)")
     args = parser.parse_args(argv)
@@ -223,6 +241,9 @@ def main(argv=None) -> int:
         return 2
     if args.k < 1:
         print(f"error: --k {args.k} must be >= 1 (the segment length)", file=sys.stderr)
+        return 2
+    if not np.isfinite(args.near) or args.near <= 0:
+        print(f"error: --near {args.near} must be a finite radius > 0", file=sys.stderr)
         return 2
     goal = None
     if args.goal is not None:
@@ -236,7 +257,7 @@ def main(argv=None) -> int:
     try:
         loaded = load(args.source)
         rows = [
-            {"env_steps": steps, "seed": seed, **stats(arrays, goal, args.k)}
+            {"env_steps": steps, "seed": seed, **stats(arrays, goal, args.k, args.near)}
             for steps, seed, arrays in loaded
         ]
     except EpisodesTooShort as err:

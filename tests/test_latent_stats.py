@@ -105,6 +105,9 @@ def test_bad_input_is_an_error(tmp_path, capsys):
         assert "two numbers" in capsys.readouterr().err
     assert latent_stats.main([str(tmp_path), "--k", "0"]) == 2
     assert "--k 0 must be >= 1" in capsys.readouterr().err
+    for near in ("0", "-1", "inf"):
+        assert latent_stats.main([str(tmp_path), "--near", near]) == 2
+        assert f"--near {float(near)} must be a finite radius > 0" in capsys.readouterr().err
     short = tmp_path.parent / f"{tmp_path.name}-short"  # not under tmp_path: rglob
     short.mkdir()
     np.savez(short / "step000000100_seed0.npz", **synthetic())  # T = 6
@@ -196,6 +199,22 @@ def test_segments_compare_the_asked_subgoal_with_the_latents_travel():
     assert "subgoal_asked" not in latent_stats.stats(segments(), goal=None)
     with pytest.raises(ValueError, match="needs at least 8 steps"):
         latent_stats.stats(segments(), goal=None, k=4)
+
+
+def test_near_goal_rows_take_the_fixed_goal_segments_that_start_near_it():
+    """Fixed-goal episode 0's segments start at x, y (0.5, 0) and (4.5, 0); the random one's
+    at (0, −0.5) and (0, −1.5), near the goal too but never counted."""
+    goal = np.array([0.5, 0.0])
+    row = latent_stats.stats(segments(), goal=goal, k=2, near=1.0)  # segment 1 only
+    assert row["segments_near_goal"] == 1
+    assert row["asked_near_goal"] == pytest.approx(5.0)
+    assert row["progress_near_goal"] == pytest.approx(5 - 41**0.5)
+    row = latent_stats.stats(segments(), goal=goal, k=2, near=5.0)  # both fixed segments
+    assert row["segments_near_goal"] == 2
+    assert row["progress_near_goal"] == pytest.approx(0.5 * ((5 - 41**0.5) + (5 - 185**0.5)))
+    row = latent_stats.stats(segments(), goal=np.array([100.0, 100.0]), k=2)
+    assert row["segments_near_goal"] == 0 and "progress_near_goal" not in row
+    assert "segments_near_goal" not in latent_stats.stats(segments(), goal=None, k=2)
 
 
 def test_first_walk_sees_the_walk_that_standing_segments_hide():
