@@ -32,12 +32,14 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   ``subgoal_asked`` ≫ ``segment_travel``;
 - with ``--goal``, the same over the fixed-goal segments that start within ``--near`` (3,
   twice the success radius) of the goal, where a policy that stalls short of it stands:
-  ``segments_near_goal`` (how many), ``asked_near_goal``, ``progress_near_goal`` and
-  ``subgoal_xy_goal_near_goal`` (the median x, y distance of their subgoals from the goal,
-  through the affine map above), absent where there are none. (On Push at 1.61 M the high
-  level there asked as far as anywhere, 21.0 against 20.2, its subgoals 4.0 from the goal
-  and past the corridor's end wall, and the segments closed 0.15 of it; the U-maze's at
-  1.71 M asked 13.4 against 16.9, 2.0 from the goal: thirty-eighth session.)
+  ``segments_near_goal`` (how many), ``asked_near_goal``, ``progress_near_goal``,
+  ``walk_near_goal`` (the torso's x, y travel) and ``subgoal_xy_goal_near_goal`` (the
+  median x, y distance of their subgoals from the goal, through the affine map above),
+  absent where there are none. (On Push at 1.61 M the high level there asked as far as
+  anywhere, 21.0 against 20.2, its subgoals 4.0 from the goal and past the corridor's end
+  wall, and the segments closed 0.15 of it, the torso walking 0.76, the noise floor's
+  0.83; the U-maze's at 1.71 M asked 13.4 against 16.9, 2.0 from the goal:
+  thirty-eighth session.)
 - ``first_walk``: the median over episodes of ‖xy[k − 1] − xy[0]‖, how far the torso moved in
   the first segment (from the first saved state), the one segment of every episode that
   starts far from the goal. ``segment_walk`` pools every later segment, and once the ant has
@@ -194,6 +196,8 @@ def stats(
             if near_goal.any():
                 row["asked_near_goal"] = float(np.median(asked[:, :e][near_goal]))
                 row["progress_near_goal"] = float(np.median(progress[:, :e][near_goal]))
+                walked = np.linalg.norm(xy[ends, :e] - xy[starts, :e], axis=-1)  # [S, E]
+                row["walk_near_goal"] = float(np.median(walked[near_goal]))
                 off_goal = np.linalg.norm(g_xy[starts + 1, :e] - goal, axis=-1)  # [S, E]
                 row["subgoal_xy_goal_near_goal"] = float(np.median(off_goal[near_goal]))
     if "block_xy" in arrays:

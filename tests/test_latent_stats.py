@@ -211,6 +211,7 @@ def test_near_goal_rows_take_the_fixed_goal_segments_that_start_near_it():
     assert row["progress_near_goal"] == pytest.approx(5 - 41**0.5)
     # x, y is half the latent, so the subgoal z[1] + (3, 4) lies at (0.5, 0) + (1.5, 2)
     assert row["subgoal_xy_goal_near_goal"] == pytest.approx(2.5)
+    assert row["walk_near_goal"] == pytest.approx(4.0)  # x 0.5 → 4.5
     row = latent_stats.stats(segments(), goal=goal, k=2, near=5.0)  # both fixed segments
     assert row["segments_near_goal"] == 2
     assert row["progress_near_goal"] == pytest.approx(0.5 * ((5 - 41**0.5) + (5 - 185**0.5)))
