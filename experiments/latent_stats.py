@@ -58,6 +58,8 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   signed ``Δy``. On Push (block at (0, 4), goal at (0, 8), cells of 4) the solution pushes
   it aside (``|Δx|`` ≈ 4); pushed +y (``Δy`` up to 4) it fills the goal's cell, the task's
   deceptive optimum: the torso then stays ≥ 2.25 from the goal, with no way past.
+  With ``--goal``, ``block_dx_near_goal`` and ``block_dy_near_goal``: the same shift at the
+  starts of the near-goal segments (above): where the block stood while the ant stalled.
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -174,6 +176,7 @@ def stats(
     }
     g_xy = subgoals_in_xy(z, g, xy)
     row["subgoal_xy_ahead"] = float(np.median(np.linalg.norm(g_xy - xy, axis=-1)))
+    near_goal = None  # [S, E]: the fixed-goal segments that start near the goal
     if k is not None:
         ends = np.arange(2 * k - 1, z.shape[0], k)  # jk + k - 1 for whole segments j >= 1
         if not len(ends):
@@ -211,6 +214,10 @@ def stats(
             shift = blocks[-1, :e, 0] - blocks[0, :e, 0]  # [E, 2]: the first block
             row["block_dx_fixed"] = float(np.median(np.abs(shift[:, 0])))
             row["block_dy_fixed"] = float(np.median(shift[:, 1]))
+            if near_goal is not None and near_goal.any():  # where it was as they started
+                shift = blocks[starts, :e, 0] - blocks[0, :e, 0]  # [S, E, 2]
+                row["block_dx_near_goal"] = float(np.median(np.abs(shift[..., 0][near_goal])))
+                row["block_dy_near_goal"] = float(np.median(shift[..., 1][near_goal]))
     if goal is not None:
         row["closest_goal"] = float(np.linalg.norm(xy[:, :e] - goal, axis=-1).min())
         row["subgoal_xy_goal"] = float(np.median(np.linalg.norm(g_xy[:, :e] - goal, axis=-1)))

@@ -57,8 +57,30 @@ def test_block_shifts_tell_a_block_pushed_aside_from_one_pushed_into_the_goal():
     assert row["block_dx_fixed"] == pytest.approx(2.0)  # median of 4 and 0
     assert row["block_dy_fixed"] == pytest.approx(1.5)  # median of 0 and 3
     assert "block_dx_fixed" not in latent_stats.stats(arrays, goal=None)  # no blocks saved
+    assert "block_dx_near_goal" not in row  # no goal, no near-goal segments
     with pytest.raises(ValueError, match=r"block_xy must be \[T, 2E, B, 2\]"):
         latent_stats.stats({**arrays, "block_xy": blocks[:, :1]}, goal=None)
+
+
+def test_block_near_goal_is_where_the_block_stood_as_those_segments_started():
+    """segments()'s fixed-goal episode starts segments at indices 1 and 3 (x, y (0.5, 0)
+    and (4.5, 0)); the block is 3 aside at index 1, back home at 3, 9 up at the end."""
+    arrays = segments()
+    blocks = np.zeros((6, 2, 1, 2))
+    blocks[1, 0, 0] = [-3.0, 0.0]
+    blocks[-1, 0, 0] = [0.0, 9.0]
+    blocks[:, 1, 0] = [7.0, 7.0]  # the random episode: ignored
+    row = latent_stats.stats(
+        {**arrays, "block_xy": blocks}, goal=np.array([0.5, 0.0]), k=2, near=1.0
+    )
+    assert (row["block_dx_near_goal"], row["block_dy_near_goal"]) == (3.0, 0.0)
+    assert (row["block_dx_fixed"], row["block_dy_fixed"]) == (0.0, 9.0)  # the episode's end
+    row = latent_stats.stats(
+        {**arrays, "block_xy": blocks}, goal=np.array([0.5, 0.0]), k=2, near=5.0
+    )
+    assert row["block_dx_near_goal"] == pytest.approx(1.5)  # median of 3 and 0
+    far = latent_stats.stats({**arrays, "block_xy": blocks}, goal=np.array([99.0, 0.0]), k=2)
+    assert "block_dx_near_goal" not in far and far["segments_near_goal"] == 0
 
 
 def test_the_printed_table_has_every_rows_columns(tmp_path, capsys):
