@@ -19,8 +19,9 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   with ``--goal``, ``subgoal_xy_goal``: the median ‖xy(g) − goal‖ over the fixed-goal
   episodes (where the high level asks the ant to go, against where it should). Meaningful
   where ``r2_x`` and ``r2_y`` are near 1; a subgoal beyond the visited region is an
-  extrapolation. (On Push at 1.6 M the subgoals in force while the ant stood in the goal's
-  corridor lay at y 8.9–12.3, at or beyond the goal: thirty-seventh session.)
+  extrapolation. (On Push at 1.6 M the subgoals in force while the torso was at the goal's
+  corridor lay at y 8.9–12.3, at or beyond the goal: thirty-seventh session; the block
+  then most likely filled the corridor, thirty-eighth.)
 - per segment of ``--k`` steps (50, the paper's k) after the first (step ``t`` of the arrays
   is the state after env step t, so segment j ≥ 1 starts from index jk − 1, where its
   subgoal was set, and ends at jk + k − 1; the first starts from the reset, which is not
@@ -39,7 +40,7 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   anywhere, 21.0 against 20.2, its subgoals 4.0 from the goal and past the corridor's end
   wall, and the segments closed 0.15 of it, the torso walking 0.76, the noise floor's
   0.83; the U-maze's at 1.71 M asked 13.4 against 16.9, 2.0 from the goal:
-  thirty-eighth session.)
+  thirty-eighth session. 0b's block trace then showed the block in the goal's cell.)
 - ``first_walk``: the median over episodes of ‖xy[k − 1] − xy[0]‖, how far the torso moved in
   the first segment (from the first saved state), the one segment of every episode that
   starts far from the goal. ``segment_walk`` pools every later segment, and once the ant has
@@ -57,7 +58,9 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   how far the first block ended from where it stood after the first step, ``|Δx|`` and the
   signed ``Δy``. On Push (block at (0, 4), goal at (0, 8), cells of 4) the solution pushes
   it aside (``|Δx|`` ≈ 4); pushed +y (``Δy`` up to 4) it fills the goal's cell, the task's
-  deceptive optimum: the torso then stays ≥ 2.25 from the goal, with no way past.
+  deceptive optimum: the torso then has no way past, and stays ≥ 2.25 from the goal unless
+  it sinks into the 0.0002 kg block (0b, thirty-eighth session: 9 of 12 successes at
+  201–502 k were that).
   With ``--goal``, ``block_dx_near_goal`` and ``block_dy_near_goal``: the same shift at the
   starts of the near-goal segments (above): where the block stood while the ant stalled.
 
