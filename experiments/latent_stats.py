@@ -62,7 +62,13 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   it sinks into the 0.0002 kg block (0b, thirty-eighth session: 9 of 12 successes at
   201–502 k were that).
   With ``--goal``, ``block_dx_near_goal`` and ``block_dy_near_goal``: the same shift at the
-  starts of the near-goal segments (above): where the block stood while the ant stalled.
+  starts of the near-goal segments (above): where the block stood while the ant stalled;
+  and ``successes_fixed``, the fixed-goal episodes whose closest approach is within the
+  success radius 1.5 (the logged ``success_eval_goal`` times E), with
+  ``successes_in_block``, those where at that step the torso's centre lies inside the
+  first block's x, y footprint (``--block-half``, 2: Push's and Fall's at scaling 4): a
+  torso sunk into the 0.0002 kg block, not a solution (0b, thirty-eighth session: 9 of 12
+  at 201–502 k).
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -90,7 +96,9 @@ from experiments.paper import Run
 from experiments.paper import episode_rows as rows_of
 
 NAME = re.compile(r"step(\d+)_seed(\d+)\.npz$")
-NEAR_GOAL = 3.0  # the *_near_goal rows' radius: twice the Ant tasks' success radius 1.5
+SUCCESS_RADIUS = 1.5  # the Ant tasks' success radius
+NEAR_GOAL = 2 * SUCCESS_RADIUS  # the *_near_goal rows' radius
+BLOCK_HALF = 2.0  # Push's and Fall's block half-size in x, y at scaling 4
 
 
 def load(source: Path) -> list[tuple[int, int, dict[str, np.ndarray]]]:
@@ -150,10 +158,12 @@ def stats(
     goal: np.ndarray | None,
     k: int | None = None,
     near: float = NEAR_GOAL,
+    block_half: float = BLOCK_HALF,
 ) -> dict[str, float]:
     """Diagnostics of one evaluation: ``z``, ``subgoal``, ``xy`` are ``[T, 2E, 2]``; ``k``
     the segment length for the per-segment rows (T ≥ 2k: one whole segment after the first;
-    None: no segment rows); ``near`` the radius around ``goal`` of the ``*_near_goal`` rows."""
+    None: no segment rows); ``near`` the radius around ``goal`` of the ``*_near_goal`` rows;
+    ``block_half`` the movable block's half-size in x, y (``successes_in_block``)."""
     z, g, xy = arrays["z"], arrays["subgoal"], arrays["xy"]
     if z.ndim != 3 or z.shape[-1] != 2 or g.shape != z.shape or xy.shape != z.shape:
         raise ValueError(
@@ -217,6 +227,14 @@ def stats(
             shift = blocks[-1, :e, 0] - blocks[0, :e, 0]  # [E, 2]: the first block
             row["block_dx_fixed"] = float(np.median(np.abs(shift[:, 0])))
             row["block_dy_fixed"] = float(np.median(shift[:, 1]))
+            if goal is not None:  # successes with the torso's centre inside the block
+                dist = np.linalg.norm(xy[:, :e] - goal, axis=-1)  # [T, E]
+                closest = np.argmin(dist, axis=0)  # [E]
+                won = dist[closest, np.arange(e)] < SUCCESS_RADIUS
+                gap = np.abs(xy[closest, np.arange(e)] - blocks[closest, np.arange(e), 0])
+                inside = np.all(gap < block_half, axis=-1)  # [E]
+                row["successes_fixed"] = int(won.sum())
+                row["successes_in_block"] = int((won & inside).sum())
             if near_goal is not None and near_goal.any():  # where it was as they started
                 shift = blocks[starts, :e, 0] - blocks[0, :e, 0]  # [S, E, 2]
                 row["block_dx_near_goal"] = float(np.median(np.abs(shift[..., 0][near_goal])))
@@ -253,6 +271,9 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--near", type=float, default=NEAR_GOAL, help="radius of the *_near_goal rows"
     )
+    parser.add_argument(
+        "--block-half", type=float, default=BLOCK_HALF, help="the block's half-size in x, y"
+    )
     parser.add_argument("--plot", type=Path, default=None, help="write the latent figure here")
     parser.add_argument("--name", default=None, help="the figure's run name (default: source)")
     args = parser.parse_args(argv)
@@ -262,9 +283,10 @@ def main(argv=None) -> int:
     if args.k < 1:
         print(f"error: --k {args.k} must be >= 1 (the segment length)", file=sys.stderr)
         return 2
-    if not np.isfinite(args.near) or args.near <= 0:
-        print(f"error: --near {args.near} must be a finite radius > 0", file=sys.stderr)
-        return 2
+    for flag, value in (("--near", args.near), ("--block-half", args.block_half)):
+        if not np.isfinite(value) or value <= 0:
+            print(f"error: {flag} {value} must be a finite length > 0", file=sys.stderr)
+            return 2
     goal = None
     if args.goal is not None:
         try:
@@ -277,7 +299,11 @@ def main(argv=None) -> int:
     try:
         loaded = load(args.source)
         rows = [
-            {"env_steps": steps, "seed": seed, **stats(arrays, goal, args.k, args.near)}
+            {
+                "env_steps": steps,
+                "seed": seed,
+                **stats(arrays, goal, args.k, args.near, args.block_half),
+            }
             for steps, seed, arrays in loaded
         ]
     except EpisodesTooShort as err:

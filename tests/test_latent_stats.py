@@ -83,6 +83,26 @@ def test_block_near_goal_is_where_the_block_stood_as_those_segments_started():
     assert "block_dx_near_goal" not in far and far["segments_near_goal"] == 0
 
 
+def test_successes_in_block_are_a_torso_inside_the_block_at_its_closest_approach():
+    """Push's false success: four fixed-goal episodes, the goal (0, 8). Episode 0 reaches
+    (0, 7.0) with the block in the goal's cell (0, 8): inside it; episode 1 reaches (0, 8)
+    with the block aside at (2.5, 4): a solution; episode 2 stops at (0, 5.5), 2.5 short;
+    episode 3 reaches (1.4, 7.5), 1.49 from the goal, 1.4 off the block's centre: inside."""
+    steps, e = 4, 4
+    xy = np.zeros((steps, 2 * e, 2))
+    blocks = np.zeros((steps, 2 * e, 1, 2))
+    blocks[:, :, 0] = [0.0, 8.0]
+    blocks[:, 1, 0] = [2.5, 4.0]
+    xy[-1, :e] = [[0.0, 7.0], [0.0, 8.0], [0.0, 5.5], [1.4, 7.5]]
+    xy[-1, e:] = [0.0, 8.0]  # random-goal episodes: not counted
+    arrays = {"z": xy, "subgoal": xy, "xy": xy, "block_xy": blocks}
+    row = latent_stats.stats(arrays, goal=np.array([0.0, 8.0]))
+    assert (row["successes_fixed"], row["successes_in_block"]) == (3, 2)
+    row = latent_stats.stats(arrays, goal=np.array([0.0, 8.0]), block_half=1.2)
+    assert row["successes_in_block"] == 1  # episode 3's torso is now outside
+    assert "successes_fixed" not in latent_stats.stats(arrays, goal=None)
+
+
 def test_the_printed_table_has_every_rows_columns(tmp_path, capsys):
     """Snapshots without block_xy (an older command) before ones with it: the block columns
     are printed, with a dash where a row has none."""
@@ -127,9 +147,10 @@ def test_bad_input_is_an_error(tmp_path, capsys):
         assert "two numbers" in capsys.readouterr().err
     assert latent_stats.main([str(tmp_path), "--k", "0"]) == 2
     assert "--k 0 must be >= 1" in capsys.readouterr().err
-    for near in ("0", "-1", "inf"):
-        assert latent_stats.main([str(tmp_path), "--near", near]) == 2
-        assert f"--near {float(near)} must be a finite radius > 0" in capsys.readouterr().err
+    for flag in ("--near", "--block-half"):
+        for value in ("0", "-1", "inf"):
+            assert latent_stats.main([str(tmp_path), flag, value]) == 2
+            assert f"{flag} {float(value)} must be a finite length > 0" in capsys.readouterr().err
     short = tmp_path.parent / f"{tmp_path.name}-short"  # not under tmp_path: rglob
     short.mkdir()
     np.savez(short / "step000000100_seed0.npz", **synthetic())  # T = 6
