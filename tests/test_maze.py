@@ -239,3 +239,32 @@ def test_point_block_contacts_refuse_two_blocks():
     with pytest.raises(ValueError, match=r'supports one movable block; use "box"'):
         maze.blocks_xml(two, "point")
     assert maze.blocks_xml(two, "box").count("<body") == 2
+
+
+def _torso_against_the_raised_block(force, **options):
+    """Push's deceptive end state in the C engine: the block held in the goal's cell (0, 8),
+    the torso at (0, 5.3), a steady +y force on the torso for 30 s; the torso's y and the
+    block's y."""
+    m = envs.make("antpush", **options).mj_model
+    block = m.jnt_qposadr[m.joint("block0_x").id]
+    d = mujoco.MjData(m)
+    d.qpos[:3] = [0.0, 5.3, 0.75]
+    d.qpos[block : block + 2] = [0.0, 4.0]  # the slides' offsets from the home cell (0, 4)
+    d.xfrc_applied[m.body("torso").id, 1] = force
+    for _ in range(1500):
+        mujoco.mj_step(m, d)
+    return d.qpos[1], d.qpos[block + 1] + 4.0
+
+
+def test_a_pressing_torso_sinks_into_the_light_block_in_the_goals_cell():
+    """Push's 0.0002 kg block gives way: pressed with 10 N (1.1 × the ant's weight) the torso
+    sinks from its face (y 6 − 0.25) to within the success radius 1.5 of the goal (0, 8),
+    which a policy finds (0b, results/table1-gpu/README.md: 9 of 12 fixed-goal successes).
+    With every leg geom touching the block, as in the original, the legs take part of the
+    push and the torso stays outside the radius; the README's geometry bullet states both."""
+    resting, _ = _torso_against_the_raised_block(0.0)
+    sunk, block_y = _torso_against_the_raised_block(10.0)
+    legs, _ = _torso_against_the_raised_block(10.0, wall_contacts="all")
+    assert resting < 5.75 and abs(block_y - 8.0) < 0.2  # the block stays in the cell
+    assert 8.0 - sunk < 1.5 < 8.0 - legs, (sunk, legs)
+    assert sunk == pytest.approx(6.58, abs=0.05) and legs == pytest.approx(5.82, abs=0.05)
