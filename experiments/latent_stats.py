@@ -64,7 +64,8 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   With ``--goal``, ``block_dx_near_goal`` and ``block_dy_near_goal``: the same shift at the
   starts of the near-goal segments (above): where the block stood while the ant stalled;
   and ``successes_fixed``, the fixed-goal episodes whose closest approach is within the
-  success radius 1.5 (the logged ``success_eval_goal`` times E), with
+  success radius 1.5 in x, y (on Push the logged ``success_eval_goal`` times E; Fall's
+  success also tests the height, which the traces lack), with
   ``successes_in_block``, those where at that step the torso's centre lies inside the
   first block's x, y footprint (``--block-half``, 2: Push's and Fall's at scaling 4): a
   torso sunk into the 0.0002 kg block, not a solution (0b, thirty-eighth session: 9 of 12
