@@ -189,6 +189,7 @@ def stats(
         "subgoal_gap": float(np.median(np.linalg.norm(z - g, axis=-1))),
     }
     g_xy = subgoals_in_xy(z, g, xy)
+    goal_dist = None if goal is None else np.linalg.norm(xy[:, :e] - goal, axis=-1)  # [T, E]
     row["subgoal_xy_ahead"] = float(np.median(np.linalg.norm(g_xy - xy, axis=-1)))
     near_goal = None  # [S, E]: the fixed-goal segments that start near the goal
     if k is not None:
@@ -197,24 +198,24 @@ def stats(
             raise EpisodesTooShort(k, z.shape[0])
         starts = ends - k  # jk - 1: the state where segment j's subgoal g[jk] was set
         z0, z1, g0 = z[starts], z[ends], g[starts + 1]  # [S, 2E, 2]
-        asked = np.linalg.norm(g0 - z0, axis=-1)
+        asked = np.linalg.norm(g0 - z0, axis=-1)  # [S, 2E]
+        walked = np.linalg.norm(xy[ends] - xy[starts], axis=-1)
+        progress = asked - np.linalg.norm(g0 - z1, axis=-1)
         row["subgoal_asked"] = float(np.median(asked))
         row["segment_travel"] = float(np.median(np.linalg.norm(z1 - z0, axis=-1)))
-        row["segment_walk"] = float(np.median(np.linalg.norm(xy[ends] - xy[starts], axis=-1)))
-        row["segment_progress"] = float(np.median(asked - np.linalg.norm(g0 - z1, axis=-1)))
+        row["segment_walk"] = float(np.median(walked))
+        row["segment_progress"] = float(np.median(progress))
         first = np.linalg.norm(xy[k - 1] - xy[0], axis=-1)  # [2E]
         row["first_walk"] = float(np.median(first))
         row["first_walk_fixed"] = float(np.median(first[:e]))
         row["first_walk_random"] = float(np.median(first[e:]))
         if goal is not None:  # the fixed-goal segments that start near the goal
-            progress = asked - np.linalg.norm(g0 - z1, axis=-1)  # [S, 2E]
-            near_goal = np.linalg.norm(xy[starts, :e] - goal, axis=-1) <= near  # [S, E]
+            near_goal = goal_dist[starts] <= near  # [S, E]
             row["segments_near_goal"] = int(near_goal.sum())
             if near_goal.any():
                 row["asked_near_goal"] = float(np.median(asked[:, :e][near_goal]))
                 row["progress_near_goal"] = float(np.median(progress[:, :e][near_goal]))
-                walked = np.linalg.norm(xy[ends, :e] - xy[starts, :e], axis=-1)  # [S, E]
-                row["walk_near_goal"] = float(np.median(walked[near_goal]))
+                row["walk_near_goal"] = float(np.median(walked[:, :e][near_goal]))
                 off_goal = np.linalg.norm(g_xy[starts + 1, :e] - goal, axis=-1)  # [S, E]
                 row["subgoal_xy_goal_near_goal"] = float(np.median(off_goal[near_goal]))
     if "block_xy" in arrays:
@@ -229,9 +230,8 @@ def stats(
             row["block_dx_fixed"] = float(np.median(np.abs(shift[:, 0])))
             row["block_dy_fixed"] = float(np.median(shift[:, 1]))
             if goal is not None:  # successes with the torso's centre inside the block
-                dist = np.linalg.norm(xy[:, :e] - goal, axis=-1)  # [T, E]
-                closest = np.argmin(dist, axis=0)  # [E]
-                won = dist[closest, np.arange(e)] < SUCCESS_RADIUS
+                closest = np.argmin(goal_dist, axis=0)  # [E]
+                won = goal_dist[closest, np.arange(e)] < SUCCESS_RADIUS
                 gap = np.abs(xy[closest, np.arange(e)] - blocks[closest, np.arange(e), 0])
                 inside = np.all(gap < block_half, axis=-1)  # [E]
                 row["successes_fixed"] = int(won.sum())
@@ -241,7 +241,7 @@ def stats(
                 row["block_dx_near_goal"] = float(np.median(np.abs(shift[..., 0][near_goal])))
                 row["block_dy_near_goal"] = float(np.median(shift[..., 1][near_goal]))
     if goal is not None:
-        row["closest_goal"] = float(np.linalg.norm(xy[:, :e] - goal, axis=-1).min())
+        row["closest_goal"] = float(goal_dist.min())
         row["subgoal_xy_goal"] = float(np.median(np.linalg.norm(g_xy[:, :e] - goal, axis=-1)))
     return row
 
