@@ -30,7 +30,9 @@ thirty-fifth session's miss), so a cache carried from one missed on the other. I
 covers the cards' clocks and the host CPU's target (:func:`portable_text`). Opt-in
 (``run_learning.sh``'s ``PORTABLE_CACHE=1``), measured on one H100 host only: a resumed
 command there loaded every program in 36.3 s, as the standard keys' cached resumes do, and
-trained at the usual rate (thirty-seventh session); a hit across hosts is not yet measured.
+trained at the usual rate (thirty-seventh session), and a session later a fresh machine
+start of the same kind loaded the interval program written there (thirty-eighth); where
+two hosts' fingerprints differ, a hit is not yet measured.
 
 It reads jax's private ``jax._src.cache_key`` (its ``get`` and its debug lines). Where a jax
 version lacks them, ``run`` says so on stderr and runs the module unrecorded: a diagnostic
@@ -147,8 +149,8 @@ def portable_text(devices) -> str | None:
     sessions), so a cache carried from one missed on the other. What the portable key no
     longer covers: the cards' clocks and exact memory size and the host CPU's LLVM target,
     which are in the topology; a program compiled for one host may be tuned for its
-    clocks, and XLA's autotuning results travel with the cache. Measured on one H100 host
-    (it hit there); across hosts not yet."""
+    clocks, and XLA's autotuning results travel with the cache. Measured on H100s of one
+    fingerprint (it hit, also across a machine start); across fingerprints not yet."""
     import numpy as np
 
     devs = list(np.asarray(devices).flat)
@@ -176,7 +178,7 @@ def portable_text(devices) -> str | None:
 def use_portable_gpu_key() -> bool:
     """From now on, key GPU programs in XLA's persistent cache by :func:`portable_text`
     instead of the topology's fingerprint, so that a ``.jaxcache`` carried to another host of
-    the same card type can hit (measured on one host only); every other part of the key (the
+    the same card type can hit (measured on one fingerprint only); every other part of the key (the
     computation, compile options, XLA flags, jax and backend versions) and every CPU
     program's key stay jax's own.
     ``False`` (and a note on stderr) where this jax has no ``_hash_accelerator_config``."""

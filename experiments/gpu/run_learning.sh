@@ -134,7 +134,8 @@ copier=$!
 # carried .jaxcache can hit on another machine start (experiments.cache_keys,
 # --portable-gpu-key; the key no longer covers the cards' clocks and the host CPU's target).
 # Off by default: its keys differ from jax's, so it starts a cache of its own; it hit on the
-# H100 host that wrote it (thirty-seventh session, 36.3 s), across hosts not yet measured.
+# H100 host that wrote it (thirty-seventh session, 36.3 s) and on a later machine start of
+# the same fingerprint (thirty-eighth), across fingerprints not yet measured.
 keys=(--log "$OUT/cache_keys.jsonl")
 [ "${PORTABLE_CACHE:-0}" = 1 ] && keys+=(--portable-gpu-key)
 timeout "${TRAIN_TIMEOUT:-$(left 565)}" python3 -m experiments.cache_keys run \
