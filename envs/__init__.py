@@ -64,8 +64,8 @@ def make(name: str, **options) -> AntMazeEnv | PointEnv | PointMazeEnv | Arm7Dof
     Options: ``reward`` ("dense" | "sparse"), ``xy_noise`` (σ ≥ 0), ``random_start``,
     ``image``, and the physics settings of :class:`envs.ant.Physics` (``integrator``,
     ``timestep``, ``frame_skip``, ``solver_iterations``, ``ls_iterations``, ``wall_contacts``,
-    ``max_geom_pairs``, ``max_contact_points``, ``block_contacts``, ``matmul_precision``,
-    ``rk4_unroll``, ``linalg``, ``dof_padding``, ``solver_loop``), or
+    ``max_geom_pairs``, ``max_contact_points``, ``block_contacts``, ``block_impedance``,
+    ``matmul_precision``, ``rk4_unroll``, ``linalg``, ``dof_padding``, ``solver_loop``), or
     ``physics=Physics(...)``. ``point`` and
     ``pointmaze`` take ``reward``, ``xy_noise``, ``random_start`` and ``episode_length``;
     ``pointmaze`` also ``max_step``. ``reacher7dof`` and ``pusher7dof`` take ``reward``

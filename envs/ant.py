@@ -36,7 +36,7 @@ LEGS = (
     ("back_leg", (-1, -1), 3, "-1 1 0", (-70, -30)),
     ("right_back_leg", (1, -1), 4, "1 1 0", (30, 70)),
 )
-WALL_CONTACTS = ("torso", "torso_feet", "all")
+WALL_CONTACTS = ("torso", "torso_feet", "block_legs", "all")
 ANT_NV = 14  # the free joint's 6 DOFs and 8 hinges; each block adds one per slide axis
 DOF_PADDINGS = ("auto", "always", "none")
 GPU_WARP = 32
@@ -59,6 +59,13 @@ class Physics:
     # How a movable block meets walls, platforms and the floor: "point" (its centre against
     # the geoms inflated by its half-size; exact for a block that only slides) or "box"
     block_contacts: str = "point"
+    # solimp dmin = dmax of the ant's contacts with a movable block (the block's geom takes
+    # priority; envs.maze.blocks_xml). The original's 0.995 (every geom of a maze with
+    # blocks) with its 0.0002 kg block makes those contacts so soft that the torso, the only
+    # ant geom here that touches the block besides the foot tips, sinks into a block held in
+    # Push's goal cell to within the success radius at a 10 N push; 0.9995 holds it outside
+    # as the original's every-leg contacts do (README "Choices", tests/test_maze.py).
+    block_impedance: float = 0.9995
     # Matmul precision of the physics, whatever the global default (envs.base.physics_frames)
     matmul_precision: str = "highest"
     # Stages of MJX's RK4 loop unrolled at trace time (envs.base.rk4_unroll): 1 compiles two
@@ -87,6 +94,11 @@ class Physics:
             raise ValueError(f"block_contacts {self.block_contacts!r}: allowed {BLOCK_CONTACTS}")
         if self.wall_contacts not in WALL_CONTACTS:
             raise ValueError(f"wall_contacts {self.wall_contacts!r}: allowed {WALL_CONTACTS}")
+        if not 1e-4 <= self.block_impedance <= 0.9999:  # MuJoCo's mjMINIMP, mjMAXIMP
+            raise ValueError(
+                f"block_impedance must be in [0.0001, 0.9999] (MuJoCo's solimp range), "
+                f"got {self.block_impedance}"
+            )
         if not self.timestep > 0:
             raise ValueError(f"timestep must be > 0, got {self.timestep}")
         check_precision(self.matmul_precision)
@@ -115,10 +127,14 @@ def ant_xml(z0: float, wall_contacts: str) -> str:
     """The ant body tree; contact bits by ``wall_contacts``."""
     maze_bits = BIT_WALL | BIT_BLOCK | BIT_PLATFORM
     bits_torso = BIT_FLOOR | maze_bits
-    bits_leg = BIT_FLOOR | (maze_bits if wall_contacts == "all" else 0)
+    leg_maze_bits = {"all": maze_bits, "block_legs": BIT_BLOCK}.get(wall_contacts, 0)
+    bits_leg = BIT_FLOOR | leg_maze_bits
     # "torso_feet": a massless sphere at each foot tip carries the maze contacts (one contact
     # per pair, cheaper than the capsule); the capsules still stand on the floor.
-    tip_bits = maze_bits if wall_contacts == "torso_feet" else 0
+    # "block_legs": the same, and every leg capsule also touches the movable blocks (in the
+    # original they touch everything, "all"; priced against Physics.block_impedance,
+    # BENCHMARKS.md); the tips then skip the blocks, which the ankle capsules cover.
+    tip_bits = {"torso_feet": maze_bits, "block_legs": maze_bits & ~BIT_BLOCK}.get(wall_contacts, 0)
     legs = []
     for body, (dx, dy), k, ankle_axis, (lo, hi) in LEGS:
         a, b = 0.2 * dx, 0.2 * dy
@@ -227,7 +243,7 @@ def model_xml(maze: Maze, physics: Physics) -> str:
 {world_xml(maze)}
 {ant_xml(z0, physics.wall_contacts)}
 {padding_xml(padding_dofs(nv, physics.dof_padding, jax.default_backend()))}
-{blocks_xml(maze, physics.block_contacts)}
+{blocks_xml(maze, physics.block_contacts, physics.block_impedance)}
 </worldbody>
 <actuator>{motors}</actuator>
 </mujoco>

@@ -300,7 +300,7 @@ def world_xml(maze: Maze) -> str:
     return "\n".join(lines)
 
 
-def blocks_xml(maze: Maze, contacts: str = "point") -> str:
+def blocks_xml(maze: Maze, contacts: str = "point", impedance: float | None = None) -> str:
     """MJCF bodies for the movable blocks (slide joints along their axes), and in the
     ``"point"`` representation of their contacts the static geoms that carry them.
 
@@ -320,6 +320,12 @@ def blocks_xml(maze: Maze, contacts: str = "point") -> str:
     block's real box. ``"box"`` is
     the direct model (the block's box collides with everything). One block at most in
     ``"point"`` (blocks would not touch each other).
+
+    ``impedance``: the solimp ``dmin = dmax`` of the ant's contacts with the block (its box
+    takes priority over the ant's geoms); ``None`` leaves the model's default
+    (envs.ant.Physics.block_impedance says why). The block's own contacts keep the default
+    (a stiffer floor contact raises the light block's friction, see above): in ``"box"`` a
+    massless twin of the box, ``block<k>_walls_geom``, carries them.
     """
     if contacts not in BLOCK_CONTACTS:
         raise ValueError(f"block_contacts {contacts!r}: allowed {BLOCK_CONTACTS}")
@@ -357,11 +363,21 @@ def blocks_xml(maze: Maze, contacts: str = "point") -> str:
                 f'contype="{BIT_BLOCK_CORE}" conaffinity="0" rgba="0 0 0 0"/>'
                 for i in range(BLOCK_CORE_POINTS)
             )
+        stiff, walls = "", ""
+        if impedance is not None:
+            stiff = f'priority="1" solimp="{impedance:.6g} {impedance:.6g} 0.01" '
+            if contype:  # "box": a massless twin carries the floor and wall contacts
+                walls = (
+                    f'<geom name="block{k}_walls_geom" type="box" size="{_fmt(half)}" '
+                    f'mass="0" contype="{contype}" conaffinity="0" rgba="0 0 0 0"/>'
+                )
+                contype = 0
         out.append(
             f'<body name="block{k}" pos="{_fmt(pos)}">'
             + "".join(joints)
             + f'<geom name="block{k}_geom" type="box" size="{_fmt(half)}" mass="{b.mass:.6g}" '
-            f'contype="{contype}" conaffinity="{BIT_BLOCK}" rgba="0.9 0.5 0.1 1"/>'
+            f'contype="{contype}" conaffinity="{BIT_BLOCK}" {stiff}rgba="0.9 0.5 0.1 1"/>'
+            + walls
             + core
             + "</body>"
         )

@@ -95,6 +95,27 @@ def test_collision_geoms_are_few_and_the_visual_walls_match_the_grid():
     assert visual_area == pytest.approx(18 * 16)  # 18 wall cells of 4 × 4
 
 
+def test_wall_contacts_choose_which_ant_geoms_touch_walls_and_the_block():
+    """The contact bits per ``wall_contacts`` on Push: "torso_feet" (default) and
+    "block_legs" give the torso and four foot-tip spheres the walls; "block_legs" and "all"
+    let every leg capsule touch the block, "all" the walls as well (no tips)."""
+
+    def touching(option, bit):
+        m = envs.make("antpush", wall_contacts=option).mj_model
+        return {
+            m.geom(g).name.split("_")[0]
+            for g in range(m.ngeom)
+            if m.geom_bodyid[g] and m.geom_contype[g] & bit and "block" not in m.geom(g).name
+        }
+
+    ant_parts = {"torso", "aux", "leg", "ankle"}
+    assert touching("torso_feet", maze.BIT_WALL) == touching("torso_feet", maze.BIT_BLOCK)
+    assert touching("torso_feet", maze.BIT_WALL) == {"torso", "tip"}
+    assert touching("block_legs", maze.BIT_WALL) == {"torso", "tip"}
+    assert touching("block_legs", maze.BIT_BLOCK) == ant_parts
+    assert touching("all", maze.BIT_WALL) == touching("all", maze.BIT_BLOCK) == ant_parts
+
+
 def test_bad_layouts_and_physics_are_rejected():
     with pytest.raises(ValueError, match="exactly one robot"):
         maze.Maze.create([[1, 0], [0, 1]], 4)
@@ -256,15 +277,24 @@ def _torso_against_the_raised_block(force, **options):
     return d.qpos[1], d.qpos[block + 1] + 4.0
 
 
-def test_a_pressing_torso_sinks_into_the_light_block_in_the_goals_cell():
-    """Push's 0.0002 kg block gives way: pressed with 10 N (1.1 × the ant's weight) the torso
-    sinks from its face (y 6 − 0.25) to within the success radius 1.5 of the goal (0, 8),
-    which a policy finds (0b, results/table1-gpu/README.md: 9 of 12 fixed-goal successes).
-    With every leg geom touching the block, as in the original, the legs take part of the
-    push and the torso stays outside the radius; the README's geometry bullet states both."""
+def test_the_stiff_block_contact_holds_a_pressing_torso_outside_the_goals_radius():
+    """Push's 0.0002 kg block at the original's solimp 0.995 gives way: pressed with 10 N
+    (1.1 × the ant's weight) or 20 N the torso sinks from its face (y 6 − 0.25) to within the
+    success radius 1.5 of the goal (0, 8), which a policy finds (0b, results/table1-gpu/
+    README.md: 9 of 12 fixed-goal successes). The original, with every leg geom touching the
+    block, holds it outside; so does the default block_impedance 0.9995 with this env's
+    torso-and-feet contacts, within 0.2 of the original's depth (README "Choices")."""
     resting, _ = _torso_against_the_raised_block(0.0)
-    sunk, block_y = _torso_against_the_raised_block(10.0)
-    legs, _ = _torso_against_the_raised_block(10.0, wall_contacts="all")
-    assert resting < 5.75 and abs(block_y - 8.0) < 0.2  # the block stays in the cell
-    assert 8.0 - sunk < 1.5 < 8.0 - legs, (sunk, legs)
-    assert sunk == pytest.approx(6.58, abs=0.05) and legs == pytest.approx(5.82, abs=0.05)
+    assert resting < 5.75
+    for force in (10.0, 20.0):
+        stiff, block_y = _torso_against_the_raised_block(force)
+        soft, _ = _torso_against_the_raised_block(force, block_impedance=0.995)
+        original, _ = _torso_against_the_raised_block(
+            force, wall_contacts="all", block_impedance=0.995
+        )
+        assert abs(block_y - 8.0) < 0.25  # the block stays in the cell
+        assert 8.0 - soft < 1.5 < min(8.0 - stiff, 8.0 - original), (force, soft, stiff)
+        assert abs(stiff - original) < 0.2, (force, stiff, original)
+    assert soft == pytest.approx(6.84, abs=0.05) and stiff == pytest.approx(5.99, abs=0.05)
+    with pytest.raises(ValueError, match=r"block_impedance must be in \[0.0001, 0.9999\]"):
+        envs.make("antpush", block_impedance=1.0)
