@@ -35,6 +35,9 @@ NO_IMAGE_TASKS = ("point", "pointmaze")  # point masses: no top-down view
 # The 7-DOF arms (issue #7): no x, y noise, random starts or top-down view; sparse reward.
 ARM_TASKS = ("reacher7dof", "pusher7dof")
 DOF_PADDINGS = ("auto", "always", "none")  # envs.ant.DOF_PADDINGS (config imports no envs)
+BLOCK_TASKS = ("antpush", "antfall")  # the Ant tasks with a movable block
+BLOCK_IMPEDANCE = 0.9995  # envs.ant.Physics.block_impedance's default
+ORIGINAL_BLOCK_IMPEDANCE = 0.995  # the original's; runs saved before the option used it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +55,10 @@ class EnvConfig:
     # Ant tasks only: envs.ant.Physics.dof_padding ("auto": one inert DOF on GPUs where nv
     # divides the warp, Push and Fall; "always" resumes such a GPU run on the CPU; "none")
     dof_padding: str = "auto"
+    # antpush and antfall only: envs.ant.Physics.block_impedance, the ant–block contacts'
+    # solimp (0.995, the original's, lets a pressing torso sink into Push's block to within
+    # the goal's radius; README "Choices")
+    block_impedance: float = BLOCK_IMPEDANCE
 
     def options(self, task: str) -> dict:
         if task in ARM_TASKS:
@@ -66,6 +73,8 @@ class EnvConfig:
             opts["image"] = self.image
             if self.dof_padding != "auto":
                 opts["dof_padding"] = self.dof_padding
+        if task in BLOCK_TASKS and self.block_impedance != BLOCK_IMPEDANCE:
+            opts["block_impedance"] = self.block_impedance
         if self.episode_length:
             opts["episode_length"] = self.episode_length
         return opts
@@ -268,6 +277,16 @@ class TrainConfig:
             raise ValueError(
                 f"env.dof_padding applies to the Ant tasks, not {self.task}; allowed: auto"
             )
+        if not 1e-4 <= self.env.block_impedance <= 0.9999:
+            raise ValueError(
+                f"env.block_impedance must be in [0.0001, 0.9999] (MuJoCo's solimp range), "
+                f"got {self.env.block_impedance}"
+            )
+        if self.task not in BLOCK_TASKS and self.env.block_impedance != BLOCK_IMPEDANCE:
+            raise ValueError(
+                f"env.block_impedance applies to the tasks with a movable block "
+                f"({', '.join(BLOCK_TASKS)}), not {self.task}; allowed: {BLOCK_IMPEDANCE}"
+            )
         if self.env.reward not in ("dense", "sparse"):
             raise ValueError(f"env.reward {self.env.reward!r}; allowed: dense, sparse")
         if not self.env.xy_noise >= 0:
@@ -463,8 +482,14 @@ def read_config(path) -> TrainConfig:
     """A run's saved ``config.json``; ``ValueError`` naming the file if it is unreadable."""
     try:
         with open(path) as f:
-            return TrainConfig.from_dict(json.load(f))
-    except (OSError, ValueError, TypeError, KeyError) as err:
+            saved = json.load(f)
+        env = saved.get("env")
+        if saved.get("task") in BLOCK_TASKS and isinstance(env, dict):
+            # saved before env.block_impedance existed: such a run used the original's
+            # contacts, so resuming it asks for --env.block-impedance 0.995
+            env.setdefault("block_impedance", ORIGINAL_BLOCK_IMPEDANCE)
+        return TrainConfig.from_dict(saved)
+    except (OSError, ValueError, TypeError, KeyError, AttributeError) as err:
         raise ValueError(
             f"{path} is not a readable run configuration ({err}); allowed: the config.json "
             "a run wrote (restore it, or start a new --run)"

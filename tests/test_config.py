@@ -172,6 +172,8 @@ def test_changed_fields_lists_dotted_names_in_field_order():
         ("--task point --env.image true", "allowed: false"),
         ("--env.dof-padding on", "env.dof_padding 'on'; allowed: auto, always, none"),
         ("--task point --env.dof-padding always", "applies to the Ant tasks, not point"),
+        ("--task antmaze --env.block-impedance 0.995", "movable block (antpush, antfall)"),
+        ("--task antpush --env.block-impedance 1", "must be in [0.0001, 0.9999]"),
         ("--env.object-density 50", "only pusher7dof has an object"),
         ("--task pusher7dof --env.object-density=-1", "only pusher7dof has an object"),
         ("--env.random-start maybe", "expected true or false"),
@@ -256,6 +258,34 @@ def test_env_dof_padding_reaches_the_ant_tasks():
     cfg = parse("--task antpush --env.dof-padding always")
     assert cfg.env.options("antpush")["dof_padding"] == "always"
     assert envs.make("antpush", **cfg.env.options("antpush")).mj_model.nv == 17
+
+
+def test_env_block_impedance_reaches_the_block_tasks_and_old_runs_keep_theirs(tmp_path):
+    """``--env.block-impedance`` (envs.ant.Physics.block_impedance) reaches Push and Fall
+    only off its default, which is the env's (another task refuses it: the exit-2 cases
+    below); a Push config saved
+    before the option existed reads back with the original's 0.995 that it ran with, so a
+    resume at the new default is refused (check_resumable) instead of changing its physics."""
+    import envs
+    from envs import ant
+    from hlps_jax import config
+
+    assert config.BLOCK_IMPEDANCE == ant.Physics().block_impedance
+    assert "block_impedance" not in parse("--task antpush").env.options("antpush")
+    old = parse("--task antpush --env.block-impedance 0.995")
+    assert old.env.options("antpush")["block_impedance"] == 0.995
+    m = envs.make("antpush", **old.env.options("antpush")).mj_model
+    np.testing.assert_allclose(m.geom("block0_geom").solimp[:2], 0.995)
+    assert m.geom("block0_geom").priority == 1
+    for task, expected in (("antpush", 0.995), ("antmaze", config.BLOCK_IMPEDANCE)):
+        saved = dataclasses.asdict(parse(f"--task {task}"))
+        del saved["env"]["block_impedance"]
+        path = tmp_path / f"{task}.json"
+        path.write_text(json.dumps(saved))
+        assert config.read_config(path).env.block_impedance == expected
+    path.write_text("[1, 2]")
+    with pytest.raises(ValueError, match="not a readable run configuration"):
+        config.read_config(path)
 
 
 @pytest.mark.parametrize(
