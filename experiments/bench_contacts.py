@@ -35,6 +35,11 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 - ``while_loop``, ``scan_loop`` (a physics option): ``solver_loop="while"`` / ``"scan"``,
   MJX's Newton iterations as its ``while_loop`` or as a scan of ``solver_iterations`` steps
   (``envs.base.solver_loop``; ``"auto"``, in ``full``, is the scan on GPUs).
+- ``block_legs``, ``all_legs`` (physics options): ``wall_contacts="block_legs"`` (every
+  leg capsule also touches the movable block) and ``wall_contacts="all"`` (every ant geom
+  touches walls, platforms and blocks, as in the original); ``full`` is ``"torso_feet"``.
+- ``soft_block`` (a physics option): ``block_impedance=0.995``, the original's solimp for
+  the ant's contacts with the block instead of the default 0.9995.
 - ``no_ant_walls``: the ant's spheres (torso, foot tips) stop touching the wall boxes
   (sphere–box pairs; the border planes, the block and the floor stay).
 - ``pairs<K>`` (a physics option, not a diagnostic): MJX's broad phase keeps the ``K``
@@ -79,9 +84,13 @@ VARIANTS = (
     "unpadded",
     "while_loop",
     "scan_loop",
+    "block_legs",
+    "all_legs",
+    "soft_block",
 )
 PADDINGS = {"padded": "always", "unpadded": "none"}  # envs.ant.padding_dofs
 SOLVER_LOOP_VARIANTS = {"while_loop": "while", "scan_loop": "scan"}  # envs.base.solver_loop
+WALL_CONTACT_VARIANTS = {"block_legs": "block_legs", "all_legs": "all"}  # envs.ant.Physics
 OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
 BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split them off
 BIT_BLOCK_WALL = 64  # a fresh bit: wall boxes that only the block touches (no_ant_walls)
@@ -106,6 +115,10 @@ def variant_options(variant: str) -> dict:
         return {"dof_padding": PADDINGS[variant]}
     if variant in SOLVER_LOOP_VARIANTS:
         return {"solver_loop": SOLVER_LOOP_VARIANTS[variant]}
+    if variant in WALL_CONTACT_VARIANTS:
+        return {"wall_contacts": WALL_CONTACT_VARIANTS[variant]}
+    if variant == "soft_block":
+        return {"block_impedance": 0.995}
     if variant in VARIANTS:
         return {}
     raise ValueError(
