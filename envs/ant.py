@@ -4,7 +4,8 @@ Geometry, joint ranges and masses are gym's Ant (torso sphere r 0.25, capsule le
 density 5); the physics is rllab's: timestep 0.02 with RK4, 10 frames per control step
 (0.2 s), ±16 torque motors with gear 1 in gym's actuator order, contacts condim 3,
 friction (1, .5, .5), margin 0.01, solref (.02, 1), solimp (.8, .8, .01) — (.995, .995, .01)
-in mazes with movable blocks. The torso starts at z = 0.75 (+ the platform height).
+in mazes with movable blocks, except the ant's contacts with a block (solimp .9995:
+``Physics.block_impedance``). The torso starts at z = 0.75 (+ the platform height).
 """
 
 from __future__ import annotations
@@ -45,8 +46,10 @@ INTEGRATORS = {"rk4": "RK4", "euler": "Euler", "implicitfast": "implicitfast"}
 
 @dataclasses.dataclass(frozen=True)
 class Physics:
-    """Simulation settings. The default is the faithful rllab setting; the others are options
-    for speed (see BENCHMARKS.md before changing them)."""
+    """Simulation settings. The default is the faithful rllab setting but for the stiffer
+    ant–block contacts (``block_impedance``, which restore the original's resistance where
+    this env's speed-motivated geometry lost it); the others are options for speed (see
+    BENCHMARKS.md before changing them)."""
 
     integrator: str = "rk4"
     timestep: float = 0.02

@@ -1061,6 +1061,12 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
             f"run {config.run_name!r} exists at {run_dir} with different {', '.join(diff)}; "
             "allowed: the same options (any steps, time limit, devices, distributed, "
             "eval group, env.dof_padding) to resume, or a new --run"
+            + (
+                " (a Push or Fall run from before env.block_impedance: --env.block-impedance "
+                f"{saved.env.block_impedance})"
+                if "env.block_impedance" in diff
+                else ""
+            )
         )
 
 

@@ -116,6 +116,25 @@ def test_wall_contacts_choose_which_ant_geoms_touch_walls_and_the_block():
     assert touching("all", maze.BIT_WALL) == touching("all", maze.BIT_BLOCK) == ant_parts
 
 
+def test_block_impedance_sets_the_ant_contacts_only_in_both_block_models():
+    """The block's box takes priority at ``block_impedance`` for the ant's contacts; its own
+    floor and wall contacts keep the maze's 0.995 (the centre points in "point", a massless
+    twin of the box in "box", which the ant cannot touch)."""
+    for task, walls in (("antpush", maze.BIT_WALL), ("antfall", 0)):
+        point = envs.make(task).mj_model
+        box = envs.make(task, block_contacts="box").mj_model
+        for m in (point, box):
+            block = m.geom("block0_geom")
+            assert block.priority == 1 and block.contype == 0
+            np.testing.assert_allclose(block.solimp[:2], 0.9995)
+        twin = box.geom("block0_walls_geom")
+        assert twin.contype == maze.BIT_FLOOR | maze.BIT_PLATFORM | walls
+        assert twin.conaffinity == 0 and twin.priority == 0
+        np.testing.assert_allclose(twin.solimp[:2], 0.995)
+        assert box.body_mass[box.body("block0").id] == point.body_mass[point.body("block0").id]
+        np.testing.assert_allclose(point.geom("block0_core_0").solimp[:2], 0.995)
+
+
 def test_bad_layouts_and_physics_are_rejected():
     with pytest.raises(ValueError, match="exactly one robot"):
         maze.Maze.create([[1, 0], [0, 1]], 4)
