@@ -4,8 +4,7 @@ Geometry, joint ranges and masses are gym's Ant (torso sphere r 0.25, capsule le
 density 5); the physics is rllab's: timestep 0.02 with RK4, 10 frames per control step
 (0.2 s), ±16 torque motors with gear 1 in gym's actuator order, contacts condim 3,
 friction (1, .5, .5), margin 0.01, solref (.02, 1), solimp (.8, .8, .01) — (.995, .995, .01)
-in mazes with movable blocks, except the ant's contacts with a block (solimp .9995:
-``Physics.block_impedance``). The torso starts at z = 0.75 (+ the platform height).
+in mazes with movable blocks. The torso starts at z = 0.75 (+ the platform height).
 """
 
 from __future__ import annotations
@@ -46,29 +45,31 @@ INTEGRATORS = {"rk4": "RK4", "euler": "Euler", "implicitfast": "implicitfast"}
 
 @dataclasses.dataclass(frozen=True)
 class Physics:
-    """Simulation settings. The default is the faithful rllab setting but for the stiffer
-    ant–block contacts (``block_impedance``, which restore the original's resistance where
-    this env's speed-motivated geometry lost it); the others are options for speed (see
-    BENCHMARKS.md before changing them)."""
+    """Simulation settings. The default is the faithful rllab setting (with fewer ant geoms
+    touching the walls, measured equivalent: README "Choices"); the others are options for
+    speed (see BENCHMARKS.md before changing them)."""
 
     integrator: str = "rk4"
     timestep: float = 0.02
     frame_skip: int = 10
     solver_iterations: int = 4
     ls_iterations: int = 8
-    wall_contacts: str = "torso_feet"  # which ant geoms collide with walls, platforms, blocks
+    # Which ant geoms collide with walls, platforms, blocks: "block_legs" (default) the torso
+    # and foot-tip spheres with walls and platforms, every leg capsule as well with a movable
+    # block, as in the original (with the tips alone, a pressing torso sinks into Push's
+    # 0.0002 kg block to within the goal's radius; README "Choices"); "torso_feet" (tips
+    # alone), "torso", or "all" (every geom everything, the original, about half the speed)
+    wall_contacts: str = "block_legs"
     max_geom_pairs: int = -1  # MJX broad-phase cap per collision type (-1: off)
     max_contact_points: int = 24  # MJX cap on contacts kept per condim, deepest first (-1: off)
     # How a movable block meets walls, platforms and the floor: "point" (its centre against
     # the geoms inflated by its half-size; exact for a block that only slides) or "box"
     block_contacts: str = "point"
     # solimp dmin = dmax of the ant's contacts with a movable block (the block's geom takes
-    # priority; envs.maze.blocks_xml). The original's 0.995 (every geom of a maze with
-    # blocks) with its 0.0002 kg block makes those contacts so soft that the torso, the only
-    # ant geom here that touches the block besides the foot tips, sinks into a block held in
-    # Push's goal cell to within the success radius at a 10 N push; 0.9995 holds it outside
-    # as the original's every-leg contacts do (README "Choices", tests/test_maze.py).
-    block_impedance: float = 0.9995
+    # priority; envs.maze.blocks_xml); 0.995 is the original's, for every geom of a maze with
+    # blocks. 0.9995 with "torso_feet" also holds a pressing torso outside Push's goal radius,
+    # at no added pair, but slides the block differently from the original (README "Choices")
+    block_impedance: float = 0.995
     # Matmul precision of the physics, whatever the global default (envs.base.physics_frames)
     matmul_precision: str = "highest"
     # Stages of MJX's RK4 loop unrolled at trace time (envs.base.rk4_unroll): 1 compiles two
@@ -135,8 +136,8 @@ def ant_xml(z0: float, wall_contacts: str) -> str:
     # "torso_feet": a massless sphere at each foot tip carries the maze contacts (one contact
     # per pair, cheaper than the capsule); the capsules still stand on the floor.
     # "block_legs": the same, and every leg capsule also touches the movable blocks (in the
-    # original they touch everything, "all"; priced against Physics.block_impedance,
-    # BENCHMARKS.md); the tips then skip the blocks, which the ankle capsules cover.
+    # original they touch everything, "all"); the tips then skip the blocks, which the ankle
+    # capsules cover.
     tip_bits = {"torso_feet": maze_bits, "block_legs": maze_bits & ~BIT_BLOCK}.get(wall_contacts, 0)
     legs = []
     for body, (dx, dy), k, ankle_axis, (lo, hi) in LEGS:

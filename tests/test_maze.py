@@ -96,8 +96,8 @@ def test_collision_geoms_are_few_and_the_visual_walls_match_the_grid():
 
 
 def test_wall_contacts_choose_which_ant_geoms_touch_walls_and_the_block():
-    """The contact bits per ``wall_contacts`` on Push: "torso_feet" (default) and
-    "block_legs" give the torso and four foot-tip spheres the walls; "block_legs" and "all"
+    """The contact bits per ``wall_contacts`` on Push: "torso_feet" and "block_legs"
+    (default) give the torso and four foot-tip spheres the walls; "block_legs" and "all"
     let every leg capsule touch the block, "all" the walls as well (no tips)."""
 
     def touching(option, bit):
@@ -114,6 +114,19 @@ def test_wall_contacts_choose_which_ant_geoms_touch_walls_and_the_block():
     assert touching("block_legs", maze.BIT_WALL) == {"torso", "tip"}
     assert touching("block_legs", maze.BIT_BLOCK) == ant_parts
     assert touching("all", maze.BIT_WALL) == touching("all", maze.BIT_BLOCK) == ant_parts
+    # Without a block the default's leg bit meets nothing: the U-maze steps bit for bit as
+    # with the tips alone (its runs before the change keep their physics).
+    qpos = []
+    for option in ("torso_feet", "block_legs"):
+        m = envs.make("antmaze", wall_contacts=option).mj_model
+        d = mujoco.MjData(m)
+        actions = np.random.default_rng(0).uniform(-1, 1, (300, m.nu))
+        for a in actions:
+            d.ctrl[:] = a
+            mujoco.mj_step(m, d)
+        assert d.ncon > 0
+        qpos.append(d.qpos.copy())
+    np.testing.assert_array_equal(qpos[0], qpos[1])
 
 
 def test_block_impedance_sets_the_ant_contacts_only_in_both_block_models():
@@ -121,8 +134,8 @@ def test_block_impedance_sets_the_ant_contacts_only_in_both_block_models():
     floor and wall contacts keep the maze's 0.995 (the centre points in "point", a massless
     twin of the box in "box", which the ant cannot touch)."""
     for task, walls in (("antpush", maze.BIT_WALL), ("antfall", 0)):
-        point = envs.make(task).mj_model
-        box = envs.make(task, block_contacts="box").mj_model
+        point = envs.make(task, block_impedance=0.9995).mj_model
+        box = envs.make(task, block_contacts="box", block_impedance=0.9995).mj_model
         for m in (point, box):
             block = m.geom("block0_geom")
             assert block.priority == 1 and block.contype == 0
@@ -296,24 +309,49 @@ def _torso_against_the_raised_block(force, **options):
     return d.qpos[1], d.qpos[block + 1] + 4.0
 
 
-def test_the_stiff_block_contact_holds_a_pressing_torso_outside_the_goals_radius():
-    """Push's 0.0002 kg block at the original's solimp 0.995 gives way: pressed with 10 N
-    (1.1 × the ant's weight) or 20 N the torso sinks from its face (y 6 − 0.25) to within the
-    success radius 1.5 of the goal (0, 8), which a policy finds (0b, results/table1-gpu/
-    README.md: 9 of 12 fixed-goal successes). The original, with every leg geom touching the
-    block, holds it outside; so does the default block_impedance 0.9995 with this env's
-    torso-and-feet contacts, within 0.2 of the original's depth (README "Choices")."""
+def _torso_pushing_the_block_east(force, **options):
+    """Push's solution move in the C engine: the torso at (-2.4, 4), west of the block in its
+    home cell (0, 4), pushed +x with a steady force for 30 s; the block's x offset."""
+    m = envs.make("antpush", **options).mj_model
+    block = m.jnt_qposadr[m.joint("block0_x").id]
+    d = mujoco.MjData(m)
+    d.qpos[:3] = [-2.4, 4.0, 0.75]
+    d.xfrc_applied[m.body("torso").id, 0] = force
+    for _ in range(1500):
+        mujoco.mj_step(m, d)
+    return d.qpos[block]
+
+
+ORIGINAL_CONTACTS = {"wall_contacts": "all"}  # every ant geom touches walls and blocks
+TIPS_ONLY = {"wall_contacts": "torso_feet"}  # the foot tips alone touch the block
+
+
+def test_leg_contacts_with_the_block_reproduce_the_original_where_the_tips_alone_do_not():
+    """Push's 0.0002 kg block gives way under soft contacts (solimp 0.995). With the torso
+    and foot tips alone touching it ("torso_feet", this env's choice until the thirty-ninth
+    session), a torso pressed with 10 N (1.1 × the ant's weight) or 20 N against the block
+    held in the goal's cell sinks to within the success radius 1.5 of the goal (0, 8), which
+    a policy found (0b, results/table1-gpu/README.md: 9 of 12 fixed-goal successes). The
+    default "block_legs" (every leg capsule touches the block) stops it where the original's
+    every-geom contacts do, and pushes the block as they do; the stiffer contact of the
+    tips alone (block_impedance 0.9995) holds the torso out too, but slides the block
+    differently (README "Choices")."""
     resting, _ = _torso_against_the_raised_block(0.0)
     assert resting < 5.75
     for force in (10.0, 20.0):
-        stiff, block_y = _torso_against_the_raised_block(force)
-        soft, _ = _torso_against_the_raised_block(force, block_impedance=0.995)
-        original, _ = _torso_against_the_raised_block(
-            force, wall_contacts="all", block_impedance=0.995
-        )
+        legs, block_y = _torso_against_the_raised_block(force)
+        original, _ = _torso_against_the_raised_block(force, **ORIGINAL_CONTACTS)
+        tips, _ = _torso_against_the_raised_block(force, **TIPS_ONLY)
+        stiff_tips, _ = _torso_against_the_raised_block(force, **TIPS_ONLY, block_impedance=0.9995)
         assert abs(block_y - 8.0) < 0.25  # the block stays in the cell
-        assert 8.0 - soft < 1.5 < min(8.0 - stiff, 8.0 - original), (force, soft, stiff)
-        assert abs(stiff - original) < 0.2, (force, stiff, original)
-    assert soft == pytest.approx(6.84, abs=0.05) and stiff == pytest.approx(5.99, abs=0.05)
+        assert abs(legs - original) < 0.02, (force, legs, original)
+        assert 8.0 - tips < 1.5 < min(8.0 - legs, 8.0 - stiff_tips), (force, tips, legs)
+    assert tips == pytest.approx(6.84, abs=0.05) and legs == pytest.approx(6.14, abs=0.05)
+    for force, moved in ((5.0, 0.26), (8.0, 3.95)):
+        legs = _torso_pushing_the_block_east(force)
+        original = _torso_pushing_the_block_east(force, **ORIGINAL_CONTACTS)
+        stiff_tips = _torso_pushing_the_block_east(force, **TIPS_ONLY, block_impedance=0.9995)
+        assert legs == pytest.approx(moved, abs=0.05) and abs(legs - original) < 0.05
+        assert abs(stiff_tips - original) > 0.5, (force, stiff_tips, original)
     with pytest.raises(ValueError, match=r"block_impedance must be in \[0.0001, 0.9999\]"):
         envs.make("antpush", block_impedance=1.0)
