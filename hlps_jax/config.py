@@ -36,8 +36,11 @@ NO_IMAGE_TASKS = ("point", "pointmaze")  # point masses: no top-down view
 ARM_TASKS = ("reacher7dof", "pusher7dof")
 DOF_PADDINGS = ("auto", "always", "none")  # envs.ant.DOF_PADDINGS (config imports no envs)
 BLOCK_TASKS = ("antpush", "antfall")  # the Ant tasks with a movable block
-BLOCK_IMPEDANCE = 0.9995  # envs.ant.Physics.block_impedance's default
-ORIGINAL_BLOCK_IMPEDANCE = 0.995  # the original's; runs saved before the option used it
+WALL_CONTACTS = ("torso", "torso_feet", "block_legs", "all")  # envs.ant.WALL_CONTACTS
+WALL_CONTACTS_DEFAULT = "block_legs"  # envs.ant.Physics.wall_contacts's default
+# what Push and Fall runs saved before env.wall_contacts existed ran with
+EARLIER_WALL_CONTACTS = "torso_feet"
+BLOCK_IMPEDANCE = 0.995  # envs.ant.Physics.block_impedance's default (the original's)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,9 +58,12 @@ class EnvConfig:
     # Ant tasks only: envs.ant.Physics.dof_padding ("auto": one inert DOF on GPUs where nv
     # divides the warp, Push and Fall; "always" resumes such a GPU run on the CPU; "none")
     dof_padding: str = "auto"
+    # Ant tasks only: envs.ant.Physics.wall_contacts, which ant geoms touch walls and blocks
+    # ("torso_feet", the tips alone on the block, lets a pressing torso sink into Push's block
+    # to within the goal's radius; README "Choices")
+    wall_contacts: str = WALL_CONTACTS_DEFAULT
     # antpush and antfall only: envs.ant.Physics.block_impedance, the ant–block contacts'
-    # solimp (0.995, the original's, lets a pressing torso sink into Push's block to within
-    # the goal's radius; README "Choices")
+    # solimp (0.995, the original's)
     block_impedance: float = BLOCK_IMPEDANCE
 
     def options(self, task: str) -> dict:
@@ -73,6 +79,8 @@ class EnvConfig:
             opts["image"] = self.image
             if self.dof_padding != "auto":
                 opts["dof_padding"] = self.dof_padding
+            if self.wall_contacts != WALL_CONTACTS_DEFAULT:
+                opts["wall_contacts"] = self.wall_contacts
         if task in BLOCK_TASKS and self.block_impedance != BLOCK_IMPEDANCE:
             opts["block_impedance"] = self.block_impedance
         if self.episode_length:
@@ -276,6 +284,17 @@ class TrainConfig:
         if self.task in (*NO_IMAGE_TASKS, *ARM_TASKS) and self.env.dof_padding != "auto":
             raise ValueError(
                 f"env.dof_padding applies to the Ant tasks, not {self.task}; allowed: auto"
+            )
+        if self.env.wall_contacts not in WALL_CONTACTS:
+            raise ValueError(
+                f"env.wall_contacts {self.env.wall_contacts!r}; allowed: {', '.join(WALL_CONTACTS)}"
+            )
+        if self.task in (*NO_IMAGE_TASKS, *ARM_TASKS) and (
+            self.env.wall_contacts != WALL_CONTACTS_DEFAULT
+        ):
+            raise ValueError(
+                f"env.wall_contacts applies to the Ant tasks, not {self.task}; "
+                f"allowed: {WALL_CONTACTS_DEFAULT}"
             )
         if not 1e-4 <= self.env.block_impedance <= 0.9999:
             raise ValueError(
@@ -485,9 +504,9 @@ def read_config(path) -> TrainConfig:
             saved = json.load(f)
         env = saved.get("env")
         if saved.get("task") in BLOCK_TASKS and isinstance(env, dict):
-            # saved before env.block_impedance existed: such a run used the original's
-            # contacts, so resuming it asks for --env.block-impedance 0.995
-            env.setdefault("block_impedance", ORIGINAL_BLOCK_IMPEDANCE)
+            # saved before env.wall_contacts existed: such a run had the tips alone touch the
+            # block, so resuming it asks for --env.wall-contacts torso_feet
+            env.setdefault("wall_contacts", EARLIER_WALL_CONTACTS)
         return TrainConfig.from_dict(saved)
     except (OSError, ValueError, TypeError, KeyError, AttributeError) as err:
         raise ValueError(

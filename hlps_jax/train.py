@@ -1062,9 +1062,9 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
             "allowed: the same options (any steps, time limit, devices, distributed, "
             "eval group, env.dof_padding) to resume, or a new --run"
             + (
-                " (a Push or Fall run from before env.block_impedance: --env.block-impedance "
-                f"{saved.env.block_impedance})"
-                if "env.block_impedance" in diff
+                " (a Push or Fall run from before env.wall_contacts: --env.wall-contacts "
+                f"{saved.env.wall_contacts})"
+                if "env.wall_contacts" in diff
                 else ""
             )
         )

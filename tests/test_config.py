@@ -172,7 +172,9 @@ def test_changed_fields_lists_dotted_names_in_field_order():
         ("--task point --env.image true", "allowed: false"),
         ("--env.dof-padding on", "env.dof_padding 'on'; allowed: auto, always, none"),
         ("--task point --env.dof-padding always", "applies to the Ant tasks, not point"),
-        ("--task antmaze --env.block-impedance 0.995", "movable block (antpush, antfall)"),
+        ("--task antmaze --env.block-impedance 0.9", "movable block (antpush, antfall)"),
+        ("--env.wall-contacts legs", "env.wall_contacts 'legs'; allowed: torso, torso_feet"),
+        ("--task point --env.wall-contacts all", "applies to the Ant tasks, not point"),
         ("--task antpush --env.block-impedance 1", "must be in [0.0001, 0.9999]"),
         ("--env.object-density 50", "only pusher7dof has an object"),
         ("--task pusher7dof --env.object-density=-1", "only pusher7dof has an object"),
@@ -260,29 +262,34 @@ def test_env_dof_padding_reaches_the_ant_tasks():
     assert envs.make("antpush", **cfg.env.options("antpush")).mj_model.nv == 17
 
 
-def test_env_block_impedance_reaches_the_block_tasks_and_old_runs_keep_theirs(tmp_path):
-    """``--env.block-impedance`` (envs.ant.Physics.block_impedance) reaches Push and Fall
-    only off its default, which is the env's (another task refuses it: the exit-2 cases
-    below); a Push config saved
-    before the option existed reads back with the original's 0.995 that it ran with, so a
-    resume at the new default is refused (check_resumable) instead of changing its physics."""
+def test_env_contact_options_reach_the_ant_tasks_and_old_runs_keep_theirs(tmp_path):
+    """``--env.wall-contacts`` and ``--env.block-impedance`` (envs.ant.Physics) reach the env
+    only off their defaults, which are the env's (other tasks refuse them: the exit-2 cases
+    below); a Push config saved before ``env.wall_contacts`` existed reads back with the
+    "torso_feet" it ran with, so a resume at the new default is refused (check_resumable)
+    instead of changing its physics; a U-maze config, whose physics the option leaves alone,
+    reads back at the default."""
     import envs
     from envs import ant
     from hlps_jax import config
 
+    assert config.WALL_CONTACTS == ant.WALL_CONTACTS
+    assert config.WALL_CONTACTS_DEFAULT == ant.Physics().wall_contacts
     assert config.BLOCK_IMPEDANCE == ant.Physics().block_impedance
-    assert "block_impedance" not in parse("--task antpush").env.options("antpush")
-    old = parse("--task antpush --env.block-impedance 0.995")
-    assert old.env.options("antpush")["block_impedance"] == 0.995
+    opts = parse("--task antpush").env.options("antpush")
+    assert "block_impedance" not in opts and "wall_contacts" not in opts
+    old = parse("--task antpush --env.wall-contacts torso_feet --env.block-impedance 0.9995")
+    assert old.env.options("antpush")["wall_contacts"] == "torso_feet"
+    assert old.env.options("antpush")["block_impedance"] == 0.9995
     m = envs.make("antpush", **old.env.options("antpush")).mj_model
-    np.testing.assert_allclose(m.geom("block0_geom").solimp[:2], 0.995)
-    assert m.geom("block0_geom").priority == 1
-    for task, expected in (("antpush", 0.995), ("antmaze", config.BLOCK_IMPEDANCE)):
+    np.testing.assert_allclose(m.geom("block0_geom").solimp[:2], 0.9995)
+    assert m.geom("block0_geom").priority == 1 and m.geom("tip_1_geom").contype & 4
+    for task, expected in (("antpush", "torso_feet"), ("antmaze", "block_legs")):
         saved = dataclasses.asdict(parse(f"--task {task}"))
-        del saved["env"]["block_impedance"]
+        del saved["env"]["wall_contacts"]
         path = tmp_path / f"{task}.json"
         path.write_text(json.dumps(saved))
-        assert config.read_config(path).env.block_impedance == expected
+        assert config.read_config(path).env.wall_contacts == expected
     path.write_text("[1, 2]")
     with pytest.raises(ValueError, match="not a readable run configuration"):
         config.read_config(path)

@@ -611,8 +611,8 @@ def test_accelerator_programs_decide_nothing_on_data():
 def test_resume_check_allows_another_dof_padding_only(tmp_path):
     """``check_resumable``: a run resumes with another ``env.dof_padding`` (the same physics:
     a GPU run of Push on the CPU) but not with another batch size; a config.json written
-    before the field existed reads as ``"auto"``, and before ``env.block_impedance`` as the
-    original's 0.995."""
+    before the field existed reads as ``"auto"``, and before ``env.wall_contacts`` as the
+    ``"torso_feet"`` such a Push run had."""
     import json
 
     from hlps_jax.checkpoint import Checkpointer
@@ -629,13 +629,13 @@ def test_resume_check_allows_another_dof_padding_only(tmp_path):
     check_resumable(with_overrides(saved, {"env": {"dof_padding": "always"}}), tmp_path)
     with pytest.raises(ValueError, match="with different batch_size; allowed: the same"):
         check_resumable(other, tmp_path)
-    # A Push run from before env.block_impedance ran at the original's 0.995: at the new
-    # default it is refused with the flag to pass, and resumes with it.
-    del record["env"]["block_impedance"]
+    # A Push run from before env.wall_contacts had the foot tips alone touch the block: at
+    # the new default it is refused with the flag to pass, and resumes with it.
+    del record["env"]["wall_contacts"]
     (tmp_path / "config.json").write_text(json.dumps(record))
-    with pytest.raises(ValueError, match=r"different env.block_impedance; .*impedance 0.995\)"):
+    with pytest.raises(ValueError, match=r"different env.wall_contacts; .*contacts torso_feet\)"):
         check_resumable(saved, tmp_path)
-    check_resumable(with_overrides(saved, {"env": {"block_impedance": 0.995}}), tmp_path)
+    check_resumable(with_overrides(saved, {"env": {"wall_contacts": "torso_feet"}}), tmp_path)
 
 
 def test_a_transfer_run_resumes_without_its_source_and_bad_configs_are_named(tmp_path, capsys):
