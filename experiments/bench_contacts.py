@@ -35,11 +35,12 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
 - ``while_loop``, ``scan_loop`` (a physics option): ``solver_loop="while"`` / ``"scan"``,
   MJX's Newton iterations as its ``while_loop`` or as a scan of ``solver_iterations`` steps
   (``envs.base.solver_loop``; ``"auto"``, in ``full``, is the scan on GPUs).
-- ``block_legs``, ``all_legs`` (physics options): ``wall_contacts="block_legs"`` (every
-  leg capsule also touches the movable block) and ``wall_contacts="all"`` (every ant geom
-  touches walls, platforms and blocks, as in the original); ``full`` is ``"torso_feet"``.
-- ``soft_block`` (a physics option): ``block_impedance=0.995``, the original's solimp for
-  the ant's contacts with the block instead of the default 0.9995.
+- ``torso_feet``, ``block_legs``, ``all_legs`` (physics options): ``wall_contacts`` the
+  torso and foot tips alone, every leg capsule also touching the movable block (the
+  default, as ``full``), and every ant geom touching walls, platforms and blocks (the
+  original's).
+- ``stiff_tips`` (a physics option): ``"torso_feet"`` with ``block_impedance=0.9995``, a
+  stiffer ant–block contact instead of the legs' (README "Choices").
 - ``no_ant_walls``: the ant's spheres (torso, foot tips) stop touching the wall boxes
   (sphere–box pairs; the border planes, the block and the floor stay).
 - ``pairs<K>`` (a physics option, not a diagnostic): MJX's broad phase keeps the ``K``
@@ -84,13 +85,14 @@ VARIANTS = (
     "unpadded",
     "while_loop",
     "scan_loop",
+    "torso_feet",
     "block_legs",
     "all_legs",
-    "soft_block",
+    "stiff_tips",
 )
 PADDINGS = {"padded": "always", "unpadded": "none"}  # envs.ant.padding_dofs
 SOLVER_LOOP_VARIANTS = {"while_loop": "while", "scan_loop": "scan"}  # envs.base.solver_loop
-WALL_CONTACT_VARIANTS = {"block_legs": "block_legs", "all_legs": "all"}  # envs.ant.Physics
+WALL_CONTACT_VARIANTS = {"torso_feet": "torso_feet", "block_legs": "block_legs", "all_legs": "all"}
 OPTION_VARIANTS = {"pairs": "max_geom_pairs", "points": "max_contact_points"}
 BIT_BORDER = 32  # a fresh bit for the border planes in the variants that split them off
 BIT_BLOCK_WALL = 64  # a fresh bit: wall boxes that only the block touches (no_ant_walls)
@@ -117,8 +119,8 @@ def variant_options(variant: str) -> dict:
         return {"solver_loop": SOLVER_LOOP_VARIANTS[variant]}
     if variant in WALL_CONTACT_VARIANTS:
         return {"wall_contacts": WALL_CONTACT_VARIANTS[variant]}
-    if variant == "soft_block":
-        return {"block_impedance": 0.995}
+    if variant == "stiff_tips":
+        return {"wall_contacts": "torso_feet", "block_impedance": 0.9995}
     if variant in VARIANTS:
         return {}
     raise ValueError(
