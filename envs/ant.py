@@ -45,9 +45,10 @@ INTEGRATORS = {"rk4": "RK4", "euler": "Euler", "implicitfast": "implicitfast"}
 
 @dataclasses.dataclass(frozen=True)
 class Physics:
-    """Simulation settings. The default is the faithful rllab setting (with fewer ant geoms
-    touching the walls, measured equivalent: README "Choices"); the others are options for
-    speed (see BENCHMARKS.md before changing them)."""
+    """Simulation settings. The default is the rllab setting with fewer ant geoms touching
+    the walls (a speed choice; the block's contacts measured equal to the original's:
+    README "Choices"); the others are options for speed (see BENCHMARKS.md before changing
+    them)."""
 
     integrator: str = "rk4"
     timestep: float = 0.02
@@ -58,7 +59,8 @@ class Physics:
     # and foot-tip spheres with walls and platforms, every leg capsule as well with a movable
     # block, as in the original (with the tips alone, a pressing torso sinks into Push's
     # 0.0002 kg block to within the goal's radius; README "Choices"); "torso_feet" (tips
-    # alone), "torso", or "all" (every geom everything, the original, about half the speed)
+    # alone), "torso", or "all" (every geom everything, the original; about half the speed
+    # of the tips alone)
     wall_contacts: str = "block_legs"
     max_geom_pairs: int = -1  # MJX broad-phase cap per collision type (-1: off)
     max_contact_points: int = 24  # MJX cap on contacts kept per condim, deepest first (-1: off)

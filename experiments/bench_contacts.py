@@ -37,8 +37,8 @@ Variants (applied to the compiled ``MjModel`` before ``mjx.put_model``):
   (``envs.base.solver_loop``; ``"auto"``, in ``full``, is the scan on GPUs).
 - ``torso_feet``, ``block_legs``, ``all_legs`` (physics options): ``wall_contacts`` the
   torso and foot tips alone, every leg capsule also touching the movable block (the
-  default, as ``full``), and every ant geom touching walls, platforms and blocks (the
-  original's).
+  default, as ``full``; not in the default ``--variants``), and every ant geom touching
+  walls, platforms and blocks (the original's).
 - ``stiff_tips`` (a physics option): ``"torso_feet"`` with ``block_impedance=0.9995``, a
   stiffer ant–block contact instead of the legs' (README "Choices").
 - ``no_ant_walls``: the ant's spheres (torso, foot tips) stop touching the wall boxes
@@ -86,7 +86,6 @@ VARIANTS = (
     "while_loop",
     "scan_loop",
     "torso_feet",
-    "block_legs",
     "all_legs",
     "stiff_tips",
 )

@@ -1062,8 +1062,8 @@ def check_resumable(config: TrainConfig, run_dir: Path) -> None:
             "allowed: the same options (any steps, time limit, devices, distributed, "
             "eval group, env.dof_padding) to resume, or a new --run"
             + (
-                " (a Push or Fall run from before env.wall_contacts: --env.wall-contacts "
-                f"{saved.env.wall_contacts})"
+                f" (the saved run has --env.wall-contacts {saved.env.wall_contacts}; Push and "
+                "Fall runs from before the option read back as torso_feet)"
                 if "env.wall_contacts" in diff
                 else ""
             )

@@ -463,6 +463,27 @@ def test_bench_devices_refuses_device_counts_it_cannot_run(capsys):
     assert err.value.code == 2 and "allowed a comma list of integers" in capsys.readouterr().err
 
 
+def test_check_block_contacts_reports_both_scenes_and_refuses_unknown_options(tmp_path, capsys):
+    """``check_block_contacts --no-mjx``: the C engine's four scenes for an option, in the
+    JSON and the table (the stiff tips-only contact: the pressed torso outside the goal's
+    radius, the pushed block farther than the original's); an unknown option exits 2."""
+    import json
+
+    from experiments import check_block_contacts
+
+    check_block_contacts.main(["--options", "stiff_tips", "--no-mjx", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "block_contacts-cpu-c-engine.json").read_text())["rows"]
+    got = {(r["scene"], r["force_n"]): r["c_engine"] for r in rows}
+    assert set(got) == set(check_block_contacts.SCENES)
+    assert got[("press", 10.0)] == pytest.approx(5.85, abs=0.02)  # outside: success from 6.5
+    assert got[("push", 5.0)] == pytest.approx(1.78, abs=0.05)
+    assert "stiff_tips" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        check_block_contacts.main(["--options", "legs"])
+    assert exc.value.code == 2
+    assert "allowed: block_legs, all, torso_feet" in capsys.readouterr().err
+
+
 def test_static_block_variant_keeps_geoms_and_drops_the_block_dofs():
     """bench_contacts' ``static_block`` diagnostic: the plain ant's DOFs, every geom kept."""
     import envs

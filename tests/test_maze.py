@@ -8,6 +8,7 @@ import pytest
 import envs
 from envs import ant, maze
 from envs.tasks import TASKS
+from experiments import check_block_contacts
 
 
 @pytest.mark.parametrize("name", list(TASKS))
@@ -295,31 +296,16 @@ def test_point_block_contacts_refuse_two_blocks():
 
 
 def _torso_against_the_raised_block(force, **options):
-    """Push's deceptive end state in the C engine: the block held in the goal's cell (0, 8),
-    the torso at (0, 5.3), a steady +y force on the torso for 30 s; the torso's y and the
-    block's y."""
-    m = envs.make("antpush", **options).mj_model
-    block = m.jnt_qposadr[m.joint("block0_x").id]
-    d = mujoco.MjData(m)
-    d.qpos[:3] = [0.0, 5.3, 0.75]
-    d.qpos[block : block + 2] = [0.0, 4.0]  # the slides' offsets from the home cell (0, 4)
-    d.xfrc_applied[m.body("torso").id, 1] = force
-    for _ in range(1500):
-        mujoco.mj_step(m, d)
-    return d.qpos[1], d.qpos[block + 1] + 4.0
+    """Push's deceptive end state (experiments.check_block_contacts' "press" scene): the
+    block held in the goal's cell, the torso pushed +y for 30 s; the torso's y, the block's."""
+    out = check_block_contacts.c_engine("press", force, **options)
+    return out["torso_y"], out["block_y"]
 
 
 def _torso_pushing_the_block_east(force, **options):
-    """Push's solution move in the C engine: the torso at (-2.4, 4), west of the block in its
-    home cell (0, 4), pushed +x with a steady force for 30 s; the block's x offset."""
-    m = envs.make("antpush", **options).mj_model
-    block = m.jnt_qposadr[m.joint("block0_x").id]
-    d = mujoco.MjData(m)
-    d.qpos[:3] = [-2.4, 4.0, 0.75]
-    d.xfrc_applied[m.body("torso").id, 0] = force
-    for _ in range(1500):
-        mujoco.mj_step(m, d)
-    return d.qpos[block]
+    """Push's solution move (the "push" scene): the torso west of the block in its home
+    cell, pushed +x for 30 s; the block's x offset."""
+    return check_block_contacts.c_engine("push", force, **options)["block_x"]
 
 
 ORIGINAL_CONTACTS = {"wall_contacts": "all"}  # every ant geom touches walls and blocks

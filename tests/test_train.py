@@ -633,7 +633,7 @@ def test_resume_check_allows_another_dof_padding_only(tmp_path):
     # the new default it is refused with the flag to pass, and resumes with it.
     del record["env"]["wall_contacts"]
     (tmp_path / "config.json").write_text(json.dumps(record))
-    with pytest.raises(ValueError, match=r"different env.wall_contacts; .*contacts torso_feet\)"):
+    with pytest.raises(ValueError, match=r"different env.wall_contacts; .*contacts torso_feet; "):
         check_resumable(saved, tmp_path)
     check_resumable(with_overrides(saved, {"env": {"wall_contacts": "torso_feet"}}), tmp_path)
 
