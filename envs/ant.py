@@ -229,6 +229,11 @@ def model_xml(maze: Maze, physics: Physics) -> str:
         'gear="1"/>'
         for j in ACTUATOR_ORDER
     )
+    if not maze.blocks and physics.block_impedance != Physics.block_impedance:
+        raise ValueError(
+            f"block_impedance {physics.block_impedance} applies to the mazes with a movable "
+            f"block (antpush, antfall); allowed here: {Physics.block_impedance}"
+        )
     z0 = TORSO_Z + maze.height_offset
     nv = ANT_NV + sum(len(b.axes) for b in maze.blocks)
     return f"""<mujoco model="ant_maze">

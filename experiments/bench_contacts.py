@@ -269,13 +269,23 @@ def main(argv=None) -> None:
             variant_options(v)
         except ValueError as e:
             parser.error(f"--variants: {e}")
-    for t in tasks if any(v in XML_EDITS for v in variants) else ():
-        xml = getattr(envs.make(t), "xml", "")  # refuse block edits before any compile starts
-        for v in (v for v in variants if v in XML_EDITS):
+    # Variants a task cannot take (a block edit or block option on a maze without one):
+    # named ones are an error before any compile starts; the default list skips them.
+    skipped = set()
+    for t in tasks:
+        xml = getattr(envs.make(t), "xml", "")
+        for v in variants:
             try:
-                variant_model(None, v, xml)
+                if v in XML_EDITS:
+                    variant_model(None, v, xml)
+                elif "block_impedance" in variant_options(v):
+                    envs.make(t, **variant_options(v))
             except ValueError as e:
-                parser.error(f"--tasks {t} --variants {v}: {e}")
+                if args.variants != ",".join(VARIANTS):
+                    parser.error(f"--tasks {t} --variants {v}: {e}")
+                skipped.add((t, v))
+    if skipped:
+        print("skipped (no such block): " + ", ".join(f"{t} {v}" for t, v in sorted(skipped)))
     if args.envs < 1 or args.repeats < 1:
         parser.error("--envs and --repeats must be >= 1")
     try:
@@ -294,7 +304,8 @@ def main(argv=None) -> None:
             "environment": benchlib.environment(),
         }
 
-    names = [("ant", "full")] + [(t, v) for t in tasks for v in variants if v != "full"]
+    names = [("ant", "full")]
+    names += [(t, v) for t in tasks for v in variants if v != "full" and (t, v) not in skipped]
     names += [(t, "full") for t in tasks]
     jobs = {name: functools.partial(variant_program, *name, args.envs) for name in set(names)}
     threads = benchlib.compile_threads(args.compile_threads, len(jobs))

@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 
 import envs
+from envs.maze_env import SUCCESS_RADIUS
 from experiments import benchlib
 
 FRAMES = 1500  # 30 s at the 0.02 s timestep
@@ -38,7 +39,7 @@ OPTIONS = {
     "stiff_tips": {"wall_contacts": "torso_feet", "block_impedance": 0.9995},
     "block_legs_uncapped": {"max_contact_points": -1},
 }
-SUCCESS_FROM_Y = 6.5  # the goal (0, 8) less the success radius 1.5
+SUCCESS_FROM_Y = 8.0 - SUCCESS_RADIUS  # the goal (0, 8) less the success radius
 
 
 def scene(model: mujoco.MjModel, kind: str, force: float) -> mujoco.MjData:

@@ -97,7 +97,7 @@ from experiments.paper import Run
 from experiments.paper import episode_rows as rows_of
 
 NAME = re.compile(r"step(\d+)_seed(\d+)\.npz$")
-SUCCESS_RADIUS = 1.5  # the Ant tasks' success radius
+SUCCESS_RADIUS = 1.5  # envs.maze_env.SUCCESS_RADIUS (this module imports no JAX; tested equal)
 NEAR_GOAL = 2 * SUCCESS_RADIUS  # the *_near_goal rows' radius
 BLOCK_HALF = 2.0  # Push's and Fall's block half-size in x, y at scaling 4
 

@@ -531,6 +531,15 @@ def test_nested_slides_variant_moves_the_block_as_the_task_does(capsys):
     assert "--tasks antfall --variants nested_slides: nested_slides: the task has no block" in (
         capsys.readouterr().err
     )
+    with pytest.raises(SystemExit):  # a named block option on the U-maze: refused
+        bench_contacts.main(["--tasks", "antmaze", "--variants", "stiff_tips"])
+    assert "--tasks antmaze --variants stiff_tips: block_impedance" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # the default list skips them (--envs 0 stops it there)
+        bench_contacts.main(["--envs", "0"])
+    assert capsys.readouterr().out.startswith(
+        "skipped (no such block): antfall nested_slides, antmaze nested_slides, "
+        "antmaze static_block, antmaze stiff_tips\n"
+    )
 
 
 def test_bench_stages_names_bad_models_and_stages_before_compiling(capsys):

@@ -101,6 +101,9 @@ def test_successes_in_block_are_a_torso_inside_the_block_at_its_closest_approach
     row = latent_stats.stats(arrays, goal=np.array([0.0, 8.0]), block_half=1.2)
     assert row["successes_in_block"] == 1  # episode 3's torso is now outside
     assert "successes_fixed" not in latent_stats.stats(arrays, goal=None)
+    from envs.maze_env import SUCCESS_RADIUS
+
+    assert latent_stats.SUCCESS_RADIUS == SUCCESS_RADIUS  # the module's JAX-free copy
 
 
 def test_the_printed_table_has_every_rows_columns(tmp_path, capsys):

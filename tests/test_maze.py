@@ -115,19 +115,24 @@ def test_wall_contacts_choose_which_ant_geoms_touch_walls_and_the_block():
     assert touching("block_legs", maze.BIT_WALL) == {"torso", "tip"}
     assert touching("block_legs", maze.BIT_BLOCK) == ant_parts
     assert touching("all", maze.BIT_WALL) == touching("all", maze.BIT_BLOCK) == ant_parts
-    # Without a block the default's leg bit meets nothing: the U-maze steps bit for bit as
-    # with the tips alone (its runs before the change keep their physics).
-    qpos = []
-    for option in ("torso_feet", "block_legs"):
-        m = envs.make("antmaze", wall_contacts=option).mj_model
-        d = mujoco.MjData(m)
-        actions = np.random.default_rng(0).uniform(-1, 1, (300, m.nu))
-        for a in actions:
-            d.ctrl[:] = a
-            mujoco.mj_step(m, d)
-        assert d.ncon > 0
-        qpos.append(d.qpos.copy())
-    np.testing.assert_array_equal(qpos[0], qpos[1])
+
+    # Without a block the default's leg bit meets nothing: every geom pair that MuJoCo's
+    # contype/conaffinity filter lets collide on the U-maze is the same as with the tips
+    # alone (its runs before the change keep their physics); on Push it is not.
+    def colliding(task, option):
+        m = envs.make(task, wall_contacts=option).mj_model
+        t, a = m.geom_contype, m.geom_conaffinity
+        return {
+            (m.geom(i).name, m.geom(j).name)
+            for i in range(m.ngeom)
+            for j in range(i + 1, m.ngeom)
+            if m.geom_bodyid[i] != m.geom_bodyid[j] and (t[i] & a[j] or t[j] & a[i])
+        }
+
+    for task in ("antmaze", "antfourrooms"):
+        assert colliding(task, "torso_feet") == colliding(task, "block_legs")
+    added = colliding("antpush", "block_legs") - colliding("antpush", "torso_feet")
+    assert {b for _, b in added} == {"block0_geom"} and len(added) == 12  # 12 leg capsules
 
 
 def test_block_impedance_sets_the_ant_contacts_only_in_both_block_models():
@@ -156,6 +161,8 @@ def test_bad_layouts_and_physics_are_rejected():
         ant.Physics(integrator="verlet")
     with pytest.raises(ValueError, match="wall_contacts"):
         ant.Physics(wall_contacts="legs")
+    with pytest.raises(ValueError, match=r"block_impedance 0.9 applies to the mazes with a mov"):
+        envs.make("antmaze", block_impedance=0.9)
     with pytest.raises(ValueError, match="frame_skip must be >= 1"):
         ant.Physics(frame_skip=0)
     with pytest.raises(ValueError, match=r"dof_padding 'on': allowed \('auto', 'always', 'none'\)"):
