@@ -69,7 +69,12 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   ``successes_in_block``, those where at that step the torso's centre lies inside the
   first block's x, y footprint (``--block-half``, 2: Push's and Fall's at scaling 4): a
   torso sunk into the 0.0002 kg block, not a solution (0b, thirty-eighth session: 9 of 12
-  at 201–502 k).
+  at 201–502 k). Also with ``--goal``, two counts of where the first block ended in the
+  fixed-goal episodes: ``blocks_on_goal``, its centre within 0.5 of the goal in x and in y
+  (on Push: pushed up into the goal's cell, Δy ≥ 3.5 and |Δx| < 0.5 from its home (0, 4),
+  the deceptive optimum), and ``blocks_aside``, moved ``--block-half`` (2) or more
+  sideways, the way a solution clears the corridor (0d′, fortieth session: 90 and 0 of
+  100 at 401 k).
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -100,6 +105,7 @@ NAME = re.compile(r"step(\d+)_seed(\d+)\.npz$")
 SUCCESS_RADIUS = 1.5  # envs.maze_env.SUCCESS_RADIUS (this module imports no JAX; tested equal)
 NEAR_GOAL = 2 * SUCCESS_RADIUS  # the *_near_goal rows' radius
 BLOCK_HALF = 2.0  # Push's and Fall's block half-size in x, y at scaling 4
+BLOCK_ON_GOAL = 0.5  # blocks_on_goal: the block's centre this close to the goal in x and y
 
 
 def load(source: Path) -> list[tuple[int, int, dict[str, np.ndarray]]]:
@@ -236,6 +242,10 @@ def stats(
                 inside = np.all(gap < block_half, axis=-1)  # [E]
                 row["successes_fixed"] = int(won.sum())
                 row["successes_in_block"] = int((won & inside).sum())
+                end = blocks[-1, :e, 0]  # [E, 2]: where the first block ended
+                on_goal = np.all(np.abs(end - goal) < BLOCK_ON_GOAL, axis=-1)
+                row["blocks_on_goal"] = int(on_goal.sum())
+                row["blocks_aside"] = int((np.abs(shift[:, 0]) >= block_half).sum())
             if near_goal is not None and near_goal.any():  # where it was as they started
                 shift = blocks[starts, :e, 0] - blocks[0, :e, 0]  # [S, E, 2]
                 row["block_dx_near_goal"] = float(np.median(np.abs(shift[..., 0][near_goal])))

@@ -92,15 +92,22 @@ def test_successes_in_block_are_a_torso_inside_the_block_at_its_closest_approach
     xy = np.zeros((steps, 2 * e, 2))
     blocks = np.zeros((steps, 2 * e, 1, 2))
     blocks[:, :, 0] = [0.0, 8.0]
-    blocks[:, 1, 0] = [2.5, 4.0]
+    blocks[1:, 1, 0] = [2.5, 4.0]  # episode 1's block pushed aside from its home (0, 4)
+    blocks[0, 1, 0] = [0.0, 4.0]
     xy[-1, :e] = [[0.0, 7.0], [0.0, 8.0], [0.0, 5.5], [1.4, 7.5]]
     xy[-1, e:] = [0.0, 8.0]  # random-goal episodes: not counted
     arrays = {"z": xy, "subgoal": xy, "xy": xy, "block_xy": blocks}
     row = latent_stats.stats(arrays, goal=np.array([0.0, 8.0]))
     assert (row["successes_fixed"], row["successes_in_block"]) == (3, 2)
+    # where the block ended: on the goal in episodes 0, 2 and 3, aside (x + 2.5) in 1
+    assert (row["blocks_on_goal"], row["blocks_aside"]) == (3, 1)
+    blocks[-1, 2, 0] = [0.0, 7.4]  # 0.6 short of the goal: no longer on it
+    assert latent_stats.stats(arrays, goal=np.array([0.0, 8.0]))["blocks_on_goal"] == 2
+    blocks[-1, 2, 0] = [0.0, 8.0]
     row = latent_stats.stats(arrays, goal=np.array([0.0, 8.0]), block_half=1.2)
     assert row["successes_in_block"] == 1  # episode 3's torso is now outside
     assert "successes_fixed" not in latent_stats.stats(arrays, goal=None)
+    assert "blocks_on_goal" not in latent_stats.stats(arrays, goal=None)
     from envs.maze_env import SUCCESS_RADIUS
 
     assert latent_stats.SUCCESS_RADIUS == SUCCESS_RADIUS  # the module's JAX-free copy
