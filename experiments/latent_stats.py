@@ -71,10 +71,10 @@ Per row, over the saved episodes (``[:E]`` on the fixed eval goal, ``[E:]`` rand
   torso sunk into the 0.0002 kg block, not a solution (0b, thirty-eighth session: 9 of 12
   at 201–502 k). Also with ``--goal``, two counts of where the first block ended in the
   fixed-goal episodes: ``blocks_on_goal``, its centre within 0.5 of the goal in x and in y
-  (on Push: pushed up into the goal's cell, Δy ≥ 3.5 and |Δx| < 0.5 from its home (0, 4),
-  the deceptive optimum), and ``blocks_aside``, moved ``--block-half`` (2) or more
-  sideways, the way a solution clears the corridor (0d′, fortieth session: 90 and 0 of
-  100 at 401 k).
+  (on Push, from its home (0, 4): 3.5 < Δy < 4.5 and |Δx| < 0.5, pushed up into the goal's
+  cell, the deceptive optimum); and, with or without ``--goal``, ``blocks_aside``, moved
+  ``--block-half`` (2) or more sideways, the way a solution clears the corridor (0d′,
+  fortieth session: 90 and 0 of 100 at 401 k).
 
 ``--plot latents.png`` also draws the latent-space figure of ``make figures`` (its
 ``plot_latents``) from these files: the lowest seed's first eval-goal episode at up to four
@@ -170,7 +170,8 @@ def stats(
     """Diagnostics of one evaluation: ``z``, ``subgoal``, ``xy`` are ``[T, 2E, 2]``; ``k``
     the segment length for the per-segment rows (T ≥ 2k: one whole segment after the first;
     None: no segment rows); ``near`` the radius around ``goal`` of the ``*_near_goal`` rows;
-    ``block_half`` the movable block's half-size in x, y (``successes_in_block``)."""
+    ``block_half`` the movable block's half-size in x, y (``successes_in_block``, and the
+    sideways shift that counts as ``blocks_aside``)."""
     z, g, xy = arrays["z"], arrays["subgoal"], arrays["xy"]
     if z.ndim != 3 or z.shape[-1] != 2 or g.shape != z.shape or xy.shape != z.shape:
         raise ValueError(
@@ -235,6 +236,7 @@ def stats(
             shift = blocks[-1, :e, 0] - blocks[0, :e, 0]  # [E, 2]: the first block
             row["block_dx_fixed"] = float(np.median(np.abs(shift[:, 0])))
             row["block_dy_fixed"] = float(np.median(shift[:, 1]))
+            row["blocks_aside"] = int((np.abs(shift[:, 0]) >= block_half).sum())
             if goal is not None:  # successes with the torso's centre inside the block
                 closest = np.argmin(goal_dist, axis=0)  # [E]
                 won = goal_dist[closest, np.arange(e)] < SUCCESS_RADIUS
@@ -245,7 +247,6 @@ def stats(
                 end = blocks[-1, :e, 0]  # [E, 2]: where the first block ended
                 on_goal = np.all(np.abs(end - goal) < BLOCK_ON_GOAL, axis=-1)
                 row["blocks_on_goal"] = int(on_goal.sum())
-                row["blocks_aside"] = int((np.abs(shift[:, 0]) >= block_half).sum())
             if near_goal is not None and near_goal.any():  # where it was as they started
                 shift = blocks[starts, :e, 0] - blocks[0, :e, 0]  # [S, E, 2]
                 row["block_dx_near_goal"] = float(np.median(np.abs(shift[..., 0][near_goal])))

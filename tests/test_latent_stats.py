@@ -93,7 +93,9 @@ def test_successes_in_block_are_a_torso_inside_the_block_at_its_closest_approach
     blocks = np.zeros((steps, 2 * e, 1, 2))
     blocks[:, :, 0] = [0.0, 8.0]
     blocks[1:, 1, 0] = [2.5, 4.0]  # episode 1's block pushed aside from its home (0, 4)
-    blocks[0, 1, 0] = [0.0, 4.0]
+    blocks[0, :2, 0] = [0.0, 4.0]  # episode 0's pushed up from there, 4 in y: not aside
+    blocks[:, e + 1, 0] = [5.0, 4.0]  # a random-goal episode's block, 5 aside: not counted
+    blocks[0, e + 1, 0] = [0.0, 4.0]
     xy[-1, :e] = [[0.0, 7.0], [0.0, 8.0], [0.0, 5.5], [1.4, 7.5]]
     xy[-1, e:] = [0.0, 8.0]  # random-goal episodes: not counted
     arrays = {"z": xy, "subgoal": xy, "xy": xy, "block_xy": blocks}
@@ -107,7 +109,8 @@ def test_successes_in_block_are_a_torso_inside_the_block_at_its_closest_approach
     row = latent_stats.stats(arrays, goal=np.array([0.0, 8.0]), block_half=1.2)
     assert row["successes_in_block"] == 1  # episode 3's torso is now outside
     assert "successes_fixed" not in latent_stats.stats(arrays, goal=None)
-    assert "blocks_on_goal" not in latent_stats.stats(arrays, goal=None)
+    no_goal = latent_stats.stats(arrays, goal=None)
+    assert "blocks_on_goal" not in no_goal and no_goal["blocks_aside"] == 1
     from envs.maze_env import SUCCESS_RADIUS
 
     assert latent_stats.SUCCESS_RADIUS == SUCCESS_RADIUS  # the module's JAX-free copy
@@ -123,8 +126,8 @@ def test_the_printed_table_has_every_rows_columns(tmp_path, capsys):
     np.savez(d / "step000000200_seed0.npz", **synthetic(), block_xy=blocks)
     assert latent_stats.main([str(d), "--k", "3"]) == 0
     header, first, second = capsys.readouterr().out.splitlines()[:3]
-    assert "block_dx_fixed" in header and "block_dy_fixed" in header
-    assert first.split()[-2:] == ["–", "–"] and second.split()[-2:] == ["0.00", "0.00"]
+    assert header.split()[-3:] == ["block_dx_fixed", "block_dy_fixed", "blocks_aside"]
+    assert first.split()[-3:] == ["–"] * 3 and second.split()[-3:] == ["0.00", "0.00", "0"]
 
 
 def test_a_collapsed_latent_has_no_fit():
