@@ -59,8 +59,8 @@ class Physics:
     # and foot-tip spheres with walls and platforms, every leg capsule as well with a movable
     # block, as in the original (with the tips alone, a pressing torso sinks into Push's
     # 0.0002 kg block to within the goal's radius; README "Choices"); "torso_feet" (tips
-    # alone), "torso", or "all" (every geom everything, the original; about half the speed
-    # of the tips alone)
+    # alone), "torso", or "all" (every geom everything, the original; 0.53–0.87 × the tips'
+    # speed on the CPU, BENCHMARKS.md)
     wall_contacts: str = "block_legs"
     max_geom_pairs: int = -1  # MJX broad-phase cap per collision type (-1: off)
     max_contact_points: int = 24  # MJX cap on contacts kept per condim, deepest first (-1: off)

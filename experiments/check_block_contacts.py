@@ -80,13 +80,17 @@ def c_engine(kind: str, force: float, frames: int = FRAMES, **options) -> dict:
 
 
 def mjx_all_scenes(frames: int = FRAMES, **options) -> list[dict]:
-    """:func:`readout` of every scene in ``SCENES`` after ``frames`` ``mjx.step`` calls, one
-    vmapped program (no inert DOF, so the layout is the C engine's)."""
+    """:func:`readout` of every scene in ``SCENES`` after ``frames`` MJX steps, one vmapped
+    program stepped as the env steps (``envs.base.physics_frames`` with the env's physics
+    settings; no inert DOF, so the layout is the C engine's)."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
 
-    model = envs.make("antpush", dof_padding="none", **options).mj_model
+    from envs import base
+
+    env = envs.make("antpush", dof_padding="none", **options)
+    model, p = env.mj_model, env.physics
     mx = mjx.put_model(model)
     starts = []
     for kind, force in SCENES:
@@ -96,10 +100,10 @@ def mjx_all_scenes(frames: int = FRAMES, **options) -> list[dict]:
     batch = jax.tree.map(lambda *x: jnp.stack(x), *starts)
 
     def run(d):
-        return jax.lax.scan(lambda c, _: (mjx.step(mx, c), None), d, None, length=frames)[0]
+        settings = (p.matmul_precision, p.rk4_unroll, p.linalg, p.solver_loop)
+        return base.physics_frames(mx, d, frames, *settings)
 
-    with jax.default_matmul_precision("highest"):  # the physics' precision (envs.Physics)
-        qpos = np.asarray(jax.jit(jax.vmap(run))(batch).qpos)
+    qpos = np.asarray(jax.jit(jax.vmap(run))(batch).qpos)
     return [readout(model, q) for q in qpos]
 
 
